@@ -1,0 +1,1 @@
+"""One module per ``needle-console`` subcommand (``add_arguments`` + ``main``)."""
