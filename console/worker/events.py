@@ -92,6 +92,8 @@ class VolumeReady(Event):
     spacing_mm: tuple[float, float, float]
     orientation: str
     T_patient_voxel: list[list[float]]
+    volume: Any = field(default=None, metadata={"log": False}, repr=False)
+    """The ``tracker_core.volume.Volume`` itself (not logged)."""
 
 
 @dataclass(frozen=True, kw_only=True)
