@@ -1,6 +1,7 @@
 """Frames, rigid transforms, slice planes and PCA. See docs/conventions.md for every convention."""
 
 from .pca import PCAResult, pca
+from .quaternion import quat_wxyz_from_rotation, rotation_from_quat_wxyz
 from .slice_pose import GeometryError, SlicePose, largest_component_index
 from .transforms import (
     T_RAS_LPS,
@@ -41,8 +42,10 @@ __all__ = [
     "make_transform",
     "orientation_code",
     "pca",
+    "quat_wxyz_from_rotation",
     "ras_to_lps",
     "rotation_about_axis",
+    "rotation_from_quat_wxyz",
     "transform_points",
     "transform_vectors",
 ]

@@ -158,6 +158,35 @@ class SlicePose:
         normal = np.cross(row_cos, col_cos)
         return cls(centre, normal, row_cos, col_cos)
 
+    @classmethod
+    def nearest_access_i(cls, position: ArrayLike, normal: ArrayLike, phase: ArrayLike, read: ArrayLike,
+                         tol: float = ORTHONORMAL_INPUT_TOL) -> SlicePose:
+        """The nearest Access-i-conforming pose to a requested (possibly sloppy) geometry.
+
+        Lengths are normalised, a left-handed triple is fixed by flipping the normal, the frame is
+        replaced by the nearest rotation (polar decomposition) and the sign rule is applied
+        (:meth:`normalized_for_access_i`). Refused with :class:`GeometryError`: zero, NaN or infinite
+        vectors, and any pair whose cosine exceeds ``tol`` in magnitude (parallel or clearly skewed
+        vectors have no single nearest plane).
+        """
+        pos = _vec3(position, "position")
+        n = _unit(_vec3(normal, "normal"), "normal")
+        p = _unit(_vec3(phase, "phase"), "phase")
+        r = _unit(_vec3(read, "read"), "read")
+        for (a_name, a), (b_name, b) in ((("phase", p), ("read", r)), (("normal", n), ("phase", p)),
+                                         (("normal", n), ("read", r))):
+            c = float(a @ b)
+            if not abs(c) <= tol:
+                raise GeometryError(f"{a_name} and {b_name} cannot be made orthonormal: cosine {c:.6f} "
+                                    f"exceeds the tolerance {tol:g}")
+        if float(np.cross(p, r) @ n) < 0:
+            n = -n
+        U, _, Vt = np.linalg.svd(np.column_stack([p, r, n]))
+        R = U @ Vt
+        if float(np.linalg.det(R)) < 0:  # cannot happen for a near-orthonormal right-handed input
+            raise GeometryError("geometry is degenerate: nearest frame is a reflection")
+        return cls(pos, R[:, 2], R[:, 0], R[:, 1]).normalized_for_access_i()
+
     # ------------------------------------------------------------------ conversion
     def to_dicom(self, shape: tuple[int, int], spacing: ArrayLike) -> tuple[FloatArray, FloatArray,
                                                                              FloatArray]:
@@ -211,6 +240,20 @@ class SlicePose:
             if _largest_positive(pp) and _largest_positive(rr):
                 return SlicePose(self.position.copy(), n.copy(), pp.copy(), rr.copy())
         raise GeometryError("no in-plane rotation satisfies the Access-i sign rule (ties in the vectors)")
+
+    def normalized_for_access_i_grid(self, shape: tuple[int, int], spacing: ArrayLike
+                                     ) -> tuple[SlicePose, tuple[int, int], FloatArray]:
+        """:meth:`normalized_for_access_i` plus the image ``shape`` ``(rows, columns)`` and ``spacing``
+        ``(row_spacing, column_spacing)`` that keep the same pixel footprint (the same set of pixel
+        centres in patient space): when phase and read exchange roles, rows and columns do too."""
+        sp = np.asarray(spacing, dtype=np.float64).reshape(-1)
+        if sp.shape != (2,) or np.any(sp <= 0):
+            raise GeometryError(f"spacing must be (row_spacing, column_spacing) > 0, got {sp.tolist()}")
+        rows, cols = int(shape[0]), int(shape[1])
+        out = self.normalized_for_access_i()
+        if abs(float(out.phase @ self.phase)) > 0.5:
+            return out, (rows, cols), sp.copy()
+        return out, (cols, rows), sp[::-1].copy()
 
     def is_access_i_conforming(self, tol: float = 1e-6) -> bool:
         """True if unit, orthogonal, ``normal = phase × read`` and each largest component positive."""
