@@ -1,0 +1,58 @@
+"""Needle artefact segmentation: the learned U-Net, a classical baseline, the ROI filter, evaluation, training.
+
+Public entry point (DESIGN.md)::
+
+    seg = load_segmenter()            # shipped weights; load_segmenter("classical") for the baseline
+    dets = seg.segment(image, "axial")  # any numeric dtype / scale; best first
+    dets[0].mask, dets[0].score
+
+The dataset generator (:mod:`tracker_core.segmentation.dataset`) needs :mod:`tracker_core.mrsim` and is
+imported on demand, not here.
+"""
+
+from .classical import ClassicalParams, ClassicalSegmenter
+from .detections import Detection, instances_from_probability
+from .errors import SegmenterError, check_kind
+from .evaluate import CATEGORY_ID, EvalSample, coco_detections, coco_ground_truth, coco_map, yolo_map
+from .model import KIND_CHANNEL, KINDS, NeedleUNet, UNetConfig
+from .normalize import ImageError, normalize_image
+from .roi import RegionOfInterest, RoiError
+from .segmenter import (
+    DEFAULT_WEIGHTS,
+    NeedleSegmenter,
+    Segmenter,
+    load_needle_segmenter,
+    load_segmenter,
+    load_weights,
+    save_weights,
+)
+
+__all__ = [
+    "CATEGORY_ID",
+    "DEFAULT_WEIGHTS",
+    "KINDS",
+    "KIND_CHANNEL",
+    "ClassicalParams",
+    "ClassicalSegmenter",
+    "Detection",
+    "EvalSample",
+    "ImageError",
+    "NeedleSegmenter",
+    "NeedleUNet",
+    "RegionOfInterest",
+    "RoiError",
+    "Segmenter",
+    "SegmenterError",
+    "UNetConfig",
+    "check_kind",
+    "coco_detections",
+    "coco_ground_truth",
+    "coco_map",
+    "instances_from_probability",
+    "load_needle_segmenter",
+    "load_segmenter",
+    "load_weights",
+    "normalize_image",
+    "save_weights",
+    "yolo_map",
+]

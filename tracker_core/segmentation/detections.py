@@ -1,0 +1,82 @@
+"""Detections: instance masks with a confidence, cut out of a probability map by connected components."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+Kind = str  # "axial" | "refined"
+
+#: 8-connectivity in 2D.
+_EIGHT = np.ones((3, 3), dtype=bool)
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One needle artefact found in a slice.
+
+    ``mask`` is a bool array with the image's shape (rows, columns); pixel ``(u, v)`` is ``mask[v, u]``.
+    """
+
+    mask: NDArray[np.bool_]
+    """Instance mask, the image's shape."""
+    score: float
+    """Confidence in 0..1 (mean probability over the instance)."""
+    kind: Kind
+    """``"axial"`` (cross-section) or ``"refined"`` (the needle as a line)."""
+    area_px: int = field(default=0)
+    """Number of mask pixels."""
+
+    def __post_init__(self) -> None:
+        if self.mask.dtype != np.bool_ or self.mask.ndim != 2:
+            raise ValueError(f"Detection.mask must be a 2D bool array, got {self.mask.dtype} {self.mask.shape}")
+        if not 0.0 <= self.score <= 1.0:
+            raise ValueError(f"Detection.score must be in 0..1, got {self.score}")
+        object.__setattr__(self, "area_px", int(np.count_nonzero(self.mask)))
+
+    @property
+    def centroid_pixel(self) -> tuple[float, float]:
+        """Mask centroid ``(u, v)`` in pixels (column, row)."""
+        v, u = np.nonzero(self.mask)
+        return float(u.mean()), float(v.mean())
+
+    @property
+    def bbox_pixel(self) -> tuple[int, int, int, int]:
+        """``(u_min, v_min, u_max, v_max)``, inclusive pixel indices."""
+        v, u = np.nonzero(self.mask)
+        return int(u.min()), int(v.min()), int(u.max()), int(v.max())
+
+    def __repr__(self) -> str:
+        return f"Detection(kind={self.kind!r}, score={self.score:.3f}, area_px={self.area_px})"
+
+
+def instances_from_probability(prob: NDArray[np.floating], kind: Kind, threshold: float = 0.5,
+                               min_area_px: int = 3, group_px: int = 2,
+                               max_instances: int = 20) -> list[Detection]:
+    """Connected components of ``prob > threshold`` as detections, best first.
+
+    Components closer than ``group_px`` pixels are one instance (a needle artefact can break into lobes, e.g.
+    the cos 2φ pattern of the cross-section); the instance's mask is still only the above-threshold pixels.
+    The score is the mean probability over the instance. Components smaller than ``min_area_px`` are dropped.
+    """
+    if prob.ndim != 2:
+        raise ValueError(f"probability map must be 2D, got shape {prob.shape}")
+    fg = prob > threshold
+    if not fg.any():
+        return []
+    grouped = ndimage.binary_dilation(fg, structure=_EIGHT, iterations=group_px) if group_px > 0 else fg
+    labels, n = ndimage.label(grouped, structure=_EIGHT)
+    labels = np.where(fg, labels, 0)
+    idx = np.arange(1, n + 1)
+    areas = ndimage.sum_labels(fg, labels, idx)
+    means = ndimage.mean(prob, labels, idx)
+    dets: list[Detection] = []
+    for lab, area, mean in zip(idx, areas, means, strict=True):
+        if area < min_area_px:
+            continue
+        dets.append(Detection(mask=labels == lab, score=float(np.clip(mean, 0.0, 1.0)), kind=kind))
+    dets.sort(key=lambda d: (-d.score, -d.area_px))
+    return dets[:max_instances]

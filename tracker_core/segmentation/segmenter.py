@@ -1,0 +1,198 @@
+"""``load_segmenter(path=None)``: the shipped needle segmenter (or the classical baseline) behind one interface.
+
+``seg.segment(image, kind)`` takes a 2D image of any numeric dtype and intensity scale and ``kind`` in
+``"axial"`` / ``"refined"``, and returns :class:`~tracker_core.segmentation.detections.Detection` objects
+(``.mask`` bool with the image's shape, ``.score`` in 0..1), best first. An optional
+:class:`~tracker_core.segmentation.roi.RegionOfInterest` drops detections the robot cannot have made.
+
+Weight files are ``torch.save`` dictionaries loaded with ``torch.load(weights_only=True)`` (never unpickled):
+``{"format": WEIGHTS_FORMAT, "format_version": 1, "config": {...}, "state_dict": {...}, "threshold": float,
+"min_area_px": int, "group_px": int, "meta": {...}}``. Anything else is a :class:`SegmenterError` that names
+the file and what is wrong.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from .classical import ClassicalSegmenter
+from .detections import Detection, instances_from_probability
+from .errors import SegmenterError, check_kind
+from .model import KIND_CHANNEL, KINDS, NeedleUNet, UNetConfig
+from .normalize import normalize_image
+from .roi import RegionOfInterest
+
+WEIGHTS_FORMAT = "needle-console/needle-unet"
+WEIGHTS_FORMAT_VERSION = 1
+#: The shipped weights.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "static" / "models" / "needle_unet.pt"
+#: Threads torch uses for inference unless told otherwise (the target machine has 2 cores).
+DEFAULT_THREADS = 2
+
+
+@runtime_checkable
+class Segmenter(Protocol):
+    """What the tracker calls."""
+
+    name: str
+
+    def segment(self, image: object, kind: str, roi: RegionOfInterest | None = None,
+                threshold: float | None = None) -> list[Detection]: ...
+
+
+def _fuse(model: NeedleUNet) -> nn.Module:
+    """Fold each BatchNorm into the preceding conv (eval mode): same output, fewer kernels."""
+    model = model.eval()
+    for seq in [*model.down, *model.dec]:
+        assert isinstance(seq, nn.Sequential)
+        layers = list(seq)
+        fused: list[nn.Module] = []
+        i = 0
+        while i < len(layers):
+            layer = layers[i]
+            if isinstance(layer, nn.Conv2d) and i + 1 < len(layers) and isinstance(layers[i + 1], nn.BatchNorm2d):
+                bn = layers[i + 1]
+                assert isinstance(bn, nn.BatchNorm2d)
+                fused.append(fuse_conv_bn_eval(layer, bn))
+                i += 2
+            else:
+                fused.append(layer)
+                i += 1
+        seq._modules.clear()
+        for j, m in enumerate(fused):
+            seq.add_module(str(j), m)
+    return model
+
+
+class NeedleSegmenter:
+    """The learned segmenter: :class:`NeedleUNet` → per-kind probability → connected components."""
+
+    def __init__(self, model: NeedleUNet, threshold: float = 0.5, min_area_px: int = 3, group_px: int = 2,
+                 name: str = "needle-unet", meta: dict[str, object] | None = None) -> None:
+        self.name = name
+        self.config = model.config
+        self.threshold = float(threshold)
+        self.min_area_px = int(min_area_px)
+        self.group_px = int(group_px)
+        self.meta = dict(meta or {})
+        self._net = _fuse(model).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+
+    def probability(self, image: object, kind: str) -> NDArray[np.float32]:
+        """Per-pixel needle probability (rows, columns) for ``kind``; the image may be any numeric dtype."""
+        ch = KIND_CHANNEL[check_kind(kind)]
+        x = normalize_image(image)
+        h, w = x.shape
+        m = self.config.multiple
+        ph, pw = (-h) % m, (-w) % m
+        if ph or pw:
+            x = np.pad(x, ((0, ph), (0, pw)), mode="reflect")
+        t = torch.from_numpy(np.ascontiguousarray(x))[None, None].contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            logits = self._net(t)[0, ch, :h, :w]
+            prob = torch.sigmoid(logits).numpy().astype(np.float32)
+        return prob
+
+    def segment(self, image: object, kind: str, roi: RegionOfInterest | None = None,
+                threshold: float | None = None) -> list[Detection]:
+        """Needle detections in ``image`` for ``kind``, best first (see module doc)."""
+        prob = self.probability(image, kind)
+        dets = instances_from_probability(prob, kind, self.threshold if threshold is None else threshold,
+                                          self.min_area_px, self.group_px)
+        return roi.filter(dets) if roi is not None else dets
+
+
+# ---------------------------------------------------------------------------------------------- weight files
+def save_weights(path: str | Path, model: NeedleUNet, threshold: float = 0.5, min_area_px: int = 3,
+                 group_px: int = 2, meta: dict[str, object] | None = None) -> Path:
+    """Write a weight file that :func:`load_segmenter` reads (float32 state dict + plain metadata)."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to(torch.float32).clone() if v.is_floating_point() else v.detach().clone()
+             for k, v in model.state_dict().items()}
+    torch.save({"format": WEIGHTS_FORMAT, "format_version": WEIGHTS_FORMAT_VERSION,
+                "config": model.config.to_dict(), "state_dict": state, "threshold": float(threshold),
+                "min_area_px": int(min_area_px), "group_px": int(group_px), "meta": dict(meta or {})}, p)
+    return p
+
+
+def load_weights(path: str | Path) -> tuple[NeedleUNet, dict[str, object]]:
+    """Read and validate a weight file; returns the model (eval mode) and the file's other fields."""
+    p = Path(path)
+    if not p.is_file():
+        raise SegmenterError(f"{p}: weight file not found")
+    try:
+        blob = torch.load(p, map_location="cpu", weights_only=True)
+    except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise SegmenterError(f"{p}: not a readable torch weight file (corrupted or truncated?): {first}") from exc
+    if not isinstance(blob, dict):
+        raise SegmenterError(f"{p}: expected a dictionary with 'format' and 'state_dict', got {type(blob).__name__}")
+    fmt = blob.get("format")
+    if fmt != WEIGHTS_FORMAT:
+        raise SegmenterError(f"{p}: 'format' is {fmt!r}, expected {WEIGHTS_FORMAT!r} (not a needle segmenter file)")
+    ver = blob.get("format_version")
+    if ver != WEIGHTS_FORMAT_VERSION:
+        raise SegmenterError(f"{p}: format_version {ver!r} is not supported (expected {WEIGHTS_FORMAT_VERSION})")
+    for key in ("config", "state_dict"):
+        if not isinstance(blob.get(key), dict):
+            raise SegmenterError(f"{p}: missing or malformed {key!r}")
+    try:
+        config = UNetConfig.from_dict(blob["config"])
+    except ValueError as exc:
+        raise SegmenterError(f"{p}: bad 'config': {exc}") from exc
+    if config.in_channels != 1 or config.out_channels != len(KINDS):
+        raise SegmenterError(f"{p}: config expects {config.in_channels} input / {config.out_channels} output "
+                             f"channels; this segmenter needs 1 / {len(KINDS)}")
+    model = NeedleUNet(config)
+    try:
+        model.load_state_dict(blob["state_dict"], strict=True)
+    except RuntimeError as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        raise SegmenterError(f"{p}: weights do not match the architecture in its config "
+                             f"(channels={list(config.channels)}): {' '.join(lines[:3])[:400]}") from exc
+    for k, v in model.state_dict().items():
+        if v.is_floating_point() and not torch.all(torch.isfinite(v)):
+            raise SegmenterError(f"{p}: tensor {k!r} contains NaN or infinite values")
+    thr = blob.get("threshold", 0.5)
+    if not isinstance(thr, float) or not 0.0 < thr < 1.0:
+        raise SegmenterError(f"{p}: 'threshold' must be a float in (0, 1), got {thr!r}")
+    return model.eval(), blob
+
+
+def load_segmenter(path: str | Path | None = None, num_threads: int | None = DEFAULT_THREADS
+                   ) -> NeedleSegmenter | ClassicalSegmenter:
+    """The shipped segmenter (``path=None``), the one in a weight file, or ``"classical"`` (the baseline).
+
+    ``num_threads`` sets torch's intra-op threads (process-wide) unless None.
+    """
+    if isinstance(path, str) and path == "classical":
+        return ClassicalSegmenter()
+    return load_needle_segmenter(path, num_threads)
+
+
+def load_needle_segmenter(path: str | Path | None = None, num_threads: int | None = DEFAULT_THREADS
+                          ) -> NeedleSegmenter:
+    """The learned segmenter from a weight file (``None``: the shipped one); see :func:`load_segmenter`."""
+    if num_threads is not None:
+        torch.set_num_threads(int(num_threads))
+    p = DEFAULT_WEIGHTS if path is None else Path(path)
+    model, blob = load_weights(p)
+    meta = blob.get("meta")
+    min_area, group = blob.get("min_area_px", 3), blob.get("group_px", 2)
+    if not isinstance(min_area, int) or not isinstance(group, int) or min_area < 0 or group < 0:
+        raise SegmenterError(f"{p}: 'min_area_px' and 'group_px' must be non-negative ints, "
+                             f"got {min_area!r}, {group!r}")
+    thr = blob["threshold"]
+    assert isinstance(thr, float)  # checked in load_weights
+    return NeedleSegmenter(model, threshold=thr, min_area_px=min_area, group_px=group,
+                           name=f"needle-unet ({p.name})", meta=meta if isinstance(meta, dict) else None)
+

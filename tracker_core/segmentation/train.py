@@ -1,0 +1,182 @@
+"""Training loop for :class:`~tracker_core.segmentation.model.NeedleUNet`: BCE + Dice, AdamW, one-cycle LR.
+
+Each sample trains only the head of its own kind (``"axial"`` → channel 0, ``"refined"`` → channel 1); a
+needle-free slice teaches its head to say "nothing here". Augmentation: random flips and transposes (the
+artefact's orientation depends on the readout direction, which the scanner may swap), random crops (cheaper
+steps on 2 cores), and a random intensity gamma (the normalisation makes gain and offset irrelevant already).
+The epoch with the best validation score (mean of the two kinds' COCO mask mAP50-95) is kept.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch.nn import functional
+from tqdm import tqdm
+
+from .model import KIND_CHANNEL, KINDS, NeedleUNet, UNetConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SegmentationArrays:
+    """A set of slices ready for training: normalised images, label masks and each slice's kind."""
+
+    images: NDArray[np.float32]
+    """``(N, H, W)`` float32, already through :func:`~tracker_core.segmentation.normalize.normalize_image`."""
+    masks: NDArray[np.bool_]
+    """``(N, H, W)`` bool: the needle artefact (all False for needle-free slices)."""
+    kinds: NDArray[np.int64]
+    """``(N,)`` head index per slice (``KIND_CHANNEL``)."""
+
+    def __post_init__(self) -> None:
+        if self.images.ndim != 3 or self.masks.shape != self.images.shape or self.kinds.shape != (len(self.images),):
+            raise ValueError(f"inconsistent arrays: images {self.images.shape}, masks {self.masks.shape}, "
+                             f"kinds {self.kinds.shape}")
+        if len(self.kinds) and not set(np.unique(self.kinds).tolist()) <= set(KIND_CHANNEL.values()):
+            raise ValueError(f"kinds must be in {sorted(KIND_CHANNEL.values())}, got {np.unique(self.kinds)}")
+
+    def __len__(self) -> int:
+        return int(self.images.shape[0])
+
+
+@dataclass
+class TrainConfig:
+    """Training hyper-parameters."""
+
+    epochs: int = 20
+    batch_size: int = 16
+    lr: float = 4e-3
+    weight_decay: float = 1e-4
+    crop: int | None = 128
+    """Side of the random training crop (pixels, a multiple of the model's), None for whole slices."""
+    dice_weight: float = 1.0
+    seed: int = 0
+    threads: int = 2
+    channels: tuple[int, ...] = (8, 16, 32, 48)
+    max_minutes: float | None = None
+    """Stop after the epoch that crosses this wall-clock budget."""
+
+
+@dataclass
+class TrainResult:
+    model: NeedleUNet
+    history: list[dict[str, float]] = field(default_factory=list)
+    best_epoch: int = -1
+    seconds: float = 0.0
+
+
+def _augment(x: NDArray[np.float32], y: NDArray[np.bool_], rng: np.random.Generator, crop: int | None
+             ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+    if crop is not None and (x.shape[0] > crop or x.shape[1] > crop):
+        # Bias crops toward the needle so most steps see it.
+        if y.any() and rng.random() < 0.8:
+            vv, uu = np.nonzero(y)
+            k = int(rng.integers(len(vv)))
+            cv, cu = int(vv[k]), int(uu[k])
+            v0 = int(np.clip(cv - rng.integers(crop // 8, crop - crop // 8), 0, x.shape[0] - crop))
+            u0 = int(np.clip(cu - rng.integers(crop // 8, crop - crop // 8), 0, x.shape[1] - crop))
+        else:
+            v0 = int(rng.integers(0, x.shape[0] - crop + 1))
+            u0 = int(rng.integers(0, x.shape[1] - crop + 1))
+        x, y = x[v0:v0 + crop, u0:u0 + crop], y[v0:v0 + crop, u0:u0 + crop]
+    if rng.random() < 0.5:
+        x, y = x[:, ::-1], y[:, ::-1]
+    if rng.random() < 0.5:
+        x, y = x[::-1], y[::-1]
+    if rng.random() < 0.5:
+        x, y = x.T, y.T
+    if rng.random() < 0.5:
+        g = float(np.exp(rng.normal(0.0, 0.25)))
+        x = (np.sign(x) * np.abs(x) ** g).astype(np.float32)
+    return np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(y)
+
+
+def loss_fn(logits: torch.Tensor, target: torch.Tensor, kinds: torch.Tensor, dice_weight: float = 1.0
+            ) -> torch.Tensor:
+    """BCE over the sample's own head plus a soft Dice per kind over the batch (pooled, so empty slices count)."""
+    sel = logits.gather(1, kinds.view(-1, 1, 1, 1).expand(-1, 1, *logits.shape[2:]))[:, 0]
+    bce = functional.binary_cross_entropy_with_logits(sel, target)
+    p = torch.sigmoid(sel)
+    dice_terms = []
+    for k in range(len(KINDS)):
+        m = kinds == k
+        if bool(m.any()):
+            pk, tk = p[m], target[m]
+            inter = (pk * tk).sum()
+            dice_terms.append(1.0 - (2.0 * inter + 1.0) / (pk.sum() + tk.sum() + 1.0))
+    dice = torch.stack(dice_terms).mean() if dice_terms else torch.zeros((), dtype=p.dtype)
+    return bce + dice_weight * dice
+
+
+def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[NeedleUNet], float] | None = None,
+          progress: bool = True) -> TrainResult:
+    """Train a fresh :class:`NeedleUNet` on ``train_set``; ``val_fn(model) -> score`` picks the best epoch."""
+    if len(train_set) == 0:
+        raise ValueError("training set is empty")
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = NeedleUNet(UNetConfig(channels=tuple(cfg.channels)))
+    if cfg.crop is not None and cfg.crop % model.config.multiple:
+        raise ValueError(f"crop {cfg.crop} must be a multiple of {model.config.multiple}")
+    model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, math.ceil(len(train_set) / cfg.batch_size))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch,
+                                                pct_start=0.15)
+    result = TrainResult(model=model)
+    best_score, best_state = -math.inf, copy.deepcopy(model.state_dict())
+    t0 = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = rng.permutation(len(train_set))
+        losses: list[float] = []
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
+                   unit="batch", leave=False)
+        for b in bar:
+            idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            pairs = [_augment(train_set.images[i], train_set.masks[i], rng, cfg.crop) for i in idx]
+            x = torch.from_numpy(np.stack([p[0] for p in pairs]))[:, None].contiguous(
+                memory_format=torch.channels_last)
+            y = torch.from_numpy(np.stack([p[1] for p in pairs]).astype(np.float32))
+            k = torch.from_numpy(train_set.kinds[idx].astype(np.int64))
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(model(x), y, k, cfg.dice_weight)
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss))
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+        bar.close()
+        rec: dict[str, float] = {"epoch": float(epoch + 1), "train_loss": float(np.mean(losses)),
+                                 "elapsed_s": time.perf_counter() - t0}
+        if val_fn is not None:
+            model.eval()
+            score = float(val_fn(copy.deepcopy(model)))
+            rec["val_score"] = score
+            if score > best_score:
+                best_score, best_state, result.best_epoch = score, copy.deepcopy(model.state_dict()), epoch + 1
+        else:
+            best_state, result.best_epoch = copy.deepcopy(model.state_dict()), epoch + 1
+        result.history.append(rec)
+        msg = " ".join(f"{k}={v:.4f}" for k, v in rec.items())
+        log.info("%s", msg)
+        if progress:
+            tqdm.write(msg)
+        if cfg.max_minutes is not None and rec["elapsed_s"] > 60.0 * cfg.max_minutes:
+            log.info("time budget of %.1f min reached after epoch %d", cfg.max_minutes, epoch + 1)
+            break
+    model.load_state_dict(best_state)
+    result.model = model.eval().to(memory_format=torch.contiguous_format)
+    result.seconds = time.perf_counter() - t0
+    return result
