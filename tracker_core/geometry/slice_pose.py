@@ -238,7 +238,12 @@ class SlicePose:
             n, p, r = -n, r, p  # r × p = −(p × r) = −n_old = n_new
         for pp, rr in ((p, r), (r, -p), (-p, -r), (-r, p)):
             if _largest_positive(pp) and _largest_positive(rr):
-                return SlicePose(self.position.copy(), n.copy(), pp.copy(), rr.copy())
+                # Sign flips and swaps of an orthonormal triple are exact: skip re-orthonormalising so
+                # that normalising twice is bit-for-bit the same as once.
+                out = object.__new__(SlicePose)
+                for name, value in (("position", self.position), ("normal", n), ("phase", pp), ("read", rr)):
+                    object.__setattr__(out, name, np.array(value, dtype=np.float64))
+                return out
         raise GeometryError("no in-plane rotation satisfies the Access-i sign rule (ties in the vectors)")
 
     def normalized_for_access_i_grid(self, shape: tuple[int, int], spacing: ArrayLike
