@@ -201,16 +201,22 @@ def read_dicom_series(paths: PathLike | Iterable[PathLike]) -> tuple[np.ndarray,
             if g <= POSITION_ATOL_MM:
                 raise VolumeError(f"{b.path}: duplicate slice position: same position along the normal as {a.path} "
                                   f"({float(a.ipp @ normal):.4f} mm)")
-        median = float(np.median(gaps))
-        tol = max(POSITION_ATOL_MM, SPACING_RTOL * median)
-        for a, b, g in zip(slices[:-1], slices[1:], gaps, strict=True):
-            if g > 1.5 * median:
-                n_missing = round(g / median) - 1
-                raise VolumeError(f"missing slice: gap of {g:.4f} mm between {a.path} and {b.path} where the "
-                                  f"series spacing is {median:.4f} mm (about {max(n_missing, 1)} slice(s) missing)")
-            if abs(g - median) > tol:
-                raise VolumeError(f"inconsistent slice spacing: gap of {g:.4f} mm between {a.path} and {b.path}, "
-                                  f"the other gaps are {median:.4f} mm")
+        # The smallest gap is the series spacing; gaps that are whole multiples of it are missing slices,
+        # any other deviation is inconsistent spacing (blamed on the gap furthest from the median).
+        ref_gap = float(np.min(gaps))
+        tol = max(POSITION_ATOL_MM, SPACING_RTOL * ref_gap)
+        mult = np.rint(gaps / ref_gap)
+        if np.all(np.abs(gaps - mult * ref_gap) <= mult * tol):
+            for a, b, g, m in zip(slices[:-1], slices[1:], gaps, mult, strict=True):
+                if m >= 2:
+                    raise VolumeError(f"missing slice: gap of {g:.4f} mm between {a.path} and {b.path} where the "
+                                      f"series spacing is {ref_gap:.4f} mm ({int(m) - 1} slice(s) missing)")
+        else:
+            median = float(np.median(gaps))
+            w = int(np.argmax(np.abs(gaps - median)))
+            raise VolumeError(f"inconsistent slice spacing: gap of {gaps[w]:.4f} mm between {slices[w].path} and "
+                              f"{slices[w + 1].path}; the gaps range from {ref_gap:.4f} to {float(gaps.max()):.4f} mm "
+                              f"(median {median:.4f} mm)")
         step = (slices[-1].ipp - slices[0].ipp) / (n - 1)
         for k, s in enumerate(slices):
             off = float(np.linalg.norm(s.ipp - (slices[0].ipp + k * step)))
