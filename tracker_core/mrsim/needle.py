@@ -1,0 +1,213 @@
+"""The titanium needle: geometry and its closed-form susceptibility field (physics.md).
+
+Field model (relative to the demodulated background, Lorentz-corrected, small-χ limit). The needle is a
+rod of radius ``a`` from the hub ``H = tip − length·direction`` to the tip ``T``, uniformly magnetised by
+B0 (``M = Δχ·B0/μ0``). The magnetisation splits into
+
+* a transverse part (``sinθ``): a line of 2D dipoles; for an infinitely long rod it gives exactly
+  ``ΔBz = (Δχ/2)·B0·sin²θ·(a/r)²·cos 2φ`` outside. The finite rod integrates the 3D dipole field along the
+  segment in closed form, so the field falls off smoothly beyond the tip and the hub;
+* an axial part (``cosθ``): it has no field outside an infinite rod; for a finite one it is a magnetic
+  charge ``±M·cosθ·πa²`` on the end faces, giving the tip term ``ΔBz ≈ (Δχ·B0·a²·cosθ/4)·(ẑ·r̂)/r²``
+  (the "blooming ball" near parallel to B0). The charge is softened over the face
+  (``r² → r² + 0.43·a²``), which matches the exact on-axis disc result within 3 % at 1–2 radii.
+
+Inside the metal ``ΔBz = (Δχ/6)·B0·(3cos²θ − 1)`` (no protons: the simulator gives it no signal).
+Everything here is in patient LPS mm; ``b0_dir`` is the unit B0 direction in the same frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from tracker_core.geometry import FloatArray
+
+from .constants import DELTA_CHI_TITANIUM, needle_gauge_diameter_mm
+
+#: Softening of the end-face charge, in units of a² (see the module docstring).
+TIP_SOFTENING = 0.43
+
+
+class NeedleError(ValueError):
+    """A needle that cannot be simulated (bad gauge, zero direction, non-finite pose...)."""
+
+
+def _vec3(v: ArrayLike, name: str) -> FloatArray:
+    a = np.asarray(v, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise NeedleError(f"Needle.{name} must be 3 finite numbers (patient mm), got {np.asarray(v).tolist()}")
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Needle:
+    """A straight titanium needle in patient LPS mm.
+
+    ``direction_patient`` is the unit vector from the hub toward the tip (normalised here); the shaft runs
+    from ``tip − length_mm·direction`` (the hub end) to ``tip``. ``gauge`` picks the outer diameter
+    (:func:`needle_gauge_diameter_mm`) unless ``diameter_mm`` is given.
+    """
+
+    tip_patient: FloatArray
+    direction_patient: FloatArray
+    length_mm: float = 150.0
+    gauge: int = 14
+    diameter_mm: float | None = None
+    delta_chi: float = DELTA_CHI_TITANIUM
+    radius_mm: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        tip = _vec3(self.tip_patient, "tip_patient")
+        d = _vec3(self.direction_patient, "direction_patient")
+        n = float(np.linalg.norm(d))
+        if n < 1e-9:
+            raise NeedleError("Needle.direction_patient has zero length")
+        if not (math.isfinite(self.length_mm) and self.length_mm > 0):
+            raise NeedleError(f"Needle.length_mm must be > 0, got {self.length_mm}")
+        if self.diameter_mm is None:
+            try:
+                dia = needle_gauge_diameter_mm(self.gauge)
+            except ValueError as exc:
+                raise NeedleError(f"Needle.gauge: {exc}") from None
+        else:
+            dia = float(self.diameter_mm)
+            if not (math.isfinite(dia) and 0 < dia < 20):
+                raise NeedleError(f"Needle.diameter_mm must be in (0, 20) mm, got {self.diameter_mm}")
+        if not (math.isfinite(self.delta_chi) and abs(self.delta_chi) < 1e-2):
+            raise NeedleError(f"Needle.delta_chi must be a small susceptibility difference, got {self.delta_chi}")
+        object.__setattr__(self, "tip_patient", tip)
+        object.__setattr__(self, "direction_patient", d / n)
+        object.__setattr__(self, "diameter_mm", dia)
+        object.__setattr__(self, "radius_mm", 0.5 * dia)
+
+    @classmethod
+    def from_entry(cls, entry_patient: ArrayLike, tip_patient: ArrayLike, **kwargs: object) -> Needle:
+        """A needle whose axis passes through ``entry_patient`` and ends at ``tip_patient``."""
+        e = _vec3(entry_patient, "entry_patient")
+        t = _vec3(tip_patient, "tip_patient")
+        return cls(tip_patient=t, direction_patient=t - e, **kwargs)  # type: ignore[arg-type]
+
+    @property
+    def hub_patient(self) -> FloatArray:
+        """The hub end of the shaft, ``tip − length·direction`` (patient mm)."""
+        out: FloatArray = self.tip_patient - self.length_mm * self.direction_patient
+        return out
+
+    def angle_to_deg(self, b0_dir: ArrayLike) -> float:
+        """Angle θ between the needle axis and the (unit) ``b0_dir``, in degrees within [0, 90]."""
+        b = np.asarray(b0_dir, dtype=np.float64).reshape(3)
+        c = abs(float(self.direction_patient @ b) / float(np.linalg.norm(b)))
+        return math.degrees(math.acos(min(1.0, c)))
+
+    def entry_in(self, phantom: object, step_mm: float = 0.25) -> FloatArray | None:
+        """The physical skin entry point (patient mm): where the shaft, followed from the hub toward the
+        tip, first enters breast tissue (``phantom.contains``); ``None`` if no point of the shaft is in it.
+
+        Found by stepping ``step_mm`` along the shaft, then bisecting to ~1 µm.
+        """
+        contains = phantom.contains  # type: ignore[attr-defined]
+        n = max(2, math.ceil(self.length_mm / step_mm) + 1)
+        s = np.linspace(0.0, self.length_mm, n)
+        pts = self.hub_patient[None, :] + s[:, None] * self.direction_patient[None, :]
+        inside = np.asarray(contains(pts), dtype=bool)
+        if not inside.any():
+            return None
+        i = int(np.argmax(inside))
+        if i == 0:
+            return self.hub_patient.copy()
+        lo, hi = s[i - 1], s[i]
+        for _ in range(20):
+            mid = 0.5 * (lo + hi)
+            p = self.hub_patient + mid * self.direction_patient
+            if bool(np.asarray(contains(p[None, :]))[0]):
+                hi = mid
+            else:
+                lo = mid
+        out: FloatArray = self.hub_patient + hi * self.direction_patient
+        return out
+
+    def inside(self, points_patient: ArrayLike) -> np.ndarray:
+        """Boolean: points within the metal (radius and shaft extent)."""
+        P = np.asarray(points_patient, dtype=np.float64).reshape(-1, 3)
+        rel = P - self.tip_patient
+        t = rel @ self.direction_patient
+        rho = rel - t[:, None] * self.direction_patient
+        q = np.einsum("ij,ij->i", rho, rho)
+        return np.asarray((q < self.radius_mm ** 2) & (t <= 0) & (t >= -self.length_mm))
+
+    def distance_to_axis(self, points_patient: ArrayLike) -> np.ndarray:
+        """Distance (mm) from each point to the shaft segment (hub to tip)."""
+        P = np.asarray(points_patient, dtype=np.float64).reshape(-1, 3)
+        rel = P - self.tip_patient
+        t = np.clip(rel @ self.direction_patient, -self.length_mm, 0.0)
+        d = rel - t[:, None] * self.direction_patient
+        return np.asarray(np.sqrt(np.einsum("ij,ij->i", d, d)))
+
+    def field_relative(self, points_patient: ArrayLike, b0_dir: ArrayLike) -> np.ndarray:
+        """ΔBz/B0 (dimensionless) at ``points_patient`` (N, 3) for unit ``b0_dir``; see the module doc."""
+        P = np.asarray(points_patient, dtype=np.float64).reshape(-1, 3)
+        b = np.asarray(b0_dir, dtype=np.float64).reshape(3)
+        b = b / np.linalg.norm(b)
+        return shaft_and_tip_field(P, self.tip_patient, self.direction_patient, self.length_mm,
+                                   self.radius_mm, b, self.delta_chi)
+
+
+def _tail_integrals(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """∫_t^∞ du (q+u²)^(-3/2), ∫_t^∞ du (q+u²)^(-5/2), ∫_t^∞ u du (q+u²)^(-5/2), in a cancellation-free form."""
+    S = np.sqrt(q + t * t)
+    S3 = S * S * S
+    pos = t > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Sp = S + t
+        # t > 0 (beyond the end): δ = S − t = q/(S+t) avoids cancelling large terms.
+        delta = np.where(pos, q / np.where(Sp > 0, Sp, 1.0), S - t)
+        I3 = np.where(pos, 1.0 / (S * Sp), (S - t) / (q * S))
+        I5_pos = (3 * t + 2 * delta) / (3 * S3 * Sp * (2 * t + delta))
+        I5_neg = (2 * S3 - t * (2 * t * t + 3 * q)) / (3 * q * q * S3)
+        I5 = np.where(pos, I5_pos, I5_neg)
+        J5 = 1.0 / (3 * S3)
+    return I3, I5, J5
+
+
+def shaft_and_tip_field(P: np.ndarray, tip: np.ndarray, d: np.ndarray, length: float, a: float,
+                        b: np.ndarray, delta_chi: float) -> np.ndarray:
+    """ΔBz/B0 of a finite rod (tip ``tip``, unit axis ``d`` hub→tip, ``length``, radius ``a``) for unit B0 ``b``.
+
+    Points inside the metal get the inside value (Δχ/6)(3cos²θ − 1).
+    """
+    rel = P - tip
+    t = rel @ d
+    rho = rel - t[:, None] * d
+    q = np.einsum("ij,ij->i", rho, rho)
+    cb = float(b @ d)
+    s2 = max(0.0, 1.0 - cb * cb)
+    rb = rho @ b
+    inside = (q < a * a) & (t <= 0) & (t >= -length)
+    qs = np.maximum(q, 1e-6 * a * a)
+    I3a, I5a, J5a = _tail_integrals(t, qs)
+    I3b, I5b, J5b = _tail_integrals(t + length, qs)
+    I3, I5, J5 = I3a - I3b, I5a - I5b, J5a - J5b
+    transverse = 0.25 * delta_chi * a * a * (3 * rb * (rb * I5 + cb * J5) - s2 * I3)
+    # End-face charges: + at the tip, − at the hub (axial magnetisation M·cosθ).
+    soft = TIP_SOFTENING * a * a
+    rel_h = rel + length * d
+    R2t = np.einsum("ij,ij->i", rel, rel) + soft
+    R2h = np.einsum("ij,ij->i", rel_h, rel_h) + soft
+    axial = 0.25 * delta_chi * a * a * cb * ((rel @ b) / (R2t * np.sqrt(R2t)) - (rel_h @ b) / (R2h * np.sqrt(R2h)))
+    out = transverse + axial
+    out[inside] = delta_chi / 6.0 * (3 * cb * cb - 1)
+    return np.asarray(out)
+
+
+def infinite_cylinder_field(r_mm: ArrayLike, phi_rad: ArrayLike, theta_rad: float, a_mm: float,
+                            delta_chi: float = DELTA_CHI_TITANIUM) -> np.ndarray:
+    """Textbook infinite-cylinder ΔBz/B0: outside (Δχ/2)·sin²θ·(a/r)²·cos 2φ, inside (Δχ/6)(3cos²θ − 1)."""
+    r = np.asarray(r_mm, dtype=np.float64)
+    phi = np.asarray(phi_rad, dtype=np.float64)
+    outside = 0.5 * delta_chi * math.sin(theta_rad) ** 2 * (a_mm / np.maximum(r, 1e-12)) ** 2 * np.cos(2 * phi)
+    inside_v = delta_chi / 6.0 * (3 * math.cos(theta_rad) ** 2 - 1)
+    return np.asarray(np.where(r < a_mm, inside_v, outside))

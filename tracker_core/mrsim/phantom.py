@@ -1,0 +1,233 @@
+"""A breast phantom in patient LPS mm: fat / fibroglandular texture, skin, chest wall, a lesion.
+
+Layout (head-first, patient LPS: +x left, +y posterior, +z head), default field of view 288 × 288 × 192 mm
+centred on the patient origin:
+
+* the breast is a half-ellipsoid on the chest wall: base plane ``y = 40 mm``, pointing anterior (−y) to
+  the nipple at ``y = −55 mm``; semi-axes ≈ 75 mm (x) × 95 mm (depth, y) × 65 mm (z), centre ``x = z = 0``
+  (the exact sizes vary a little with the seed);
+* skin 1.5 mm thick; subcutaneous fat; fibroglandular tissue concentrated in the middle (a seeded,
+  smoothed random field thresholded softly, so texture differs per seed);
+* pectoral muscle from ``y = 40`` to ``65 mm`` across the field of view, then lung (no signal);
+* outside: air. The robot stands in the air outside the breast surface (anterior or lateral to it), so
+  a needle enters through the skin: :meth:`Needle.entry_in` finds that point.
+
+The default lesion is the paper's 23 × 14 × 7 mm box (x × y × z) at ``(10, −15, 5)`` mm, inside the
+fibroglandular region. Everything is deterministic from ``seed``.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy import ndimage
+
+from tracker_core.geometry import FloatArray
+
+from .tissues import BREAST_TISSUES, Tissue
+
+#: Spacing (mm) of the precomputed texture grid; sampled with trilinear interpolation.
+TEXTURE_SPACING_MM = 1.0
+
+
+class PhantomError(ValueError):
+    """A phantom or lesion that cannot be built (sizes, positions)."""
+
+
+def _points(points_patient: ArrayLike) -> tuple[np.ndarray, tuple[int, ...]]:
+    P = np.asarray(points_patient, dtype=np.float64)
+    if P.shape[-1] != 3:
+        raise PhantomError(f"points must have 3 coordinates (patient mm), got shape {P.shape}")
+    return P.reshape(-1, 3), P.shape[:-1]
+
+
+@dataclass(frozen=True, eq=False)
+class Lesion:
+    """A lesion: an axis-aligned box (edge lengths along patient x, y, z) or a sphere, in patient mm."""
+
+    kind: Literal["box", "sphere"]
+    center_patient: FloatArray
+    size_mm: FloatArray
+    """Box edge lengths (x, y, z) in mm; for a sphere all three equal the diameter."""
+
+    @classmethod
+    def box(cls, center_patient: ArrayLike, size_mm: ArrayLike = (23.0, 14.0, 7.0)) -> Lesion:
+        c = np.asarray(center_patient, dtype=np.float64).reshape(-1)
+        s = np.asarray(size_mm, dtype=np.float64).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise PhantomError(f"Lesion.box: center_patient must be 3 finite numbers, got {c.tolist()}")
+        if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise PhantomError(f"Lesion.box: size_mm must be 3 positive numbers, got {s.tolist()}")
+        return cls("box", c, s)
+
+    @classmethod
+    def sphere(cls, center_patient: ArrayLike, diameter_mm: float = 10.0) -> Lesion:
+        c = np.asarray(center_patient, dtype=np.float64).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise PhantomError(f"Lesion.sphere: center_patient must be 3 finite numbers, got {c.tolist()}")
+        if not (math.isfinite(diameter_mm) and diameter_mm > 0):
+            raise PhantomError(f"Lesion.sphere: diameter_mm must be > 0, got {diameter_mm}")
+        return cls("sphere", c, np.full(3, float(diameter_mm)))
+
+    def contains(self, points_patient: ArrayLike) -> np.ndarray:
+        P, shape = _points(points_patient)
+        rel = P - self.center_patient
+        if self.kind == "box":
+            inside = np.all(np.abs(rel) <= 0.5 * self.size_mm, axis=1)
+        else:
+            inside = np.einsum("ij,ij->i", rel, rel) <= (0.5 * self.size_mm[0]) ** 2
+        return np.asarray(inside.reshape(shape))
+
+
+@functools.lru_cache(maxsize=8)
+def _texture(seed: int, shape_kji: tuple[int, int, int]) -> np.ndarray:
+    """Zero-mean, unit-variance smooth random field (two scales) for the fibroglandular pattern."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7E47]))
+    noise = rng.standard_normal(shape_kji).astype(np.float32)
+    coarse = ndimage.gaussian_filter(noise, sigma=7.0 / TEXTURE_SPACING_MM, mode="reflect")
+    fine = ndimage.gaussian_filter(noise, sigma=1.6 / TEXTURE_SPACING_MM, mode="reflect")
+    field = coarse / max(float(coarse.std()), 1e-9) + 0.45 * fine / max(float(fine.std()), 1e-9)
+    field /= max(float(field.std()), 1e-9)
+    field.setflags(write=False)
+    return field
+
+
+class Phantom:
+    """A breast phantom; build one with :meth:`breast` (or :meth:`uniform` for physics checks)."""
+
+    def __init__(self, *, seed: int = 0, lesion: Lesion | None = None,
+                 fov_mm: ArrayLike = (288.0, 288.0, 192.0), fov_center_patient: ArrayLike = (0.0, 0.0, 0.0),
+                 semi_axes_mm: ArrayLike = (75.0, 95.0, 65.0), base_y_mm: float = 40.0,
+                 skin_mm: float = 1.5, chest_wall_mm: float = 25.0,
+                 uniform_tissue: Tissue | None = None) -> None:
+        fov = np.asarray(fov_mm, dtype=np.float64).reshape(-1)
+        if fov.shape != (3,) or np.any(~np.isfinite(fov)) or np.any(fov <= 0):
+            raise PhantomError(f"Phantom: fov_mm must be 3 positive numbers, got {fov.tolist()}")
+        ax = np.asarray(semi_axes_mm, dtype=np.float64).reshape(-1)
+        if ax.shape != (3,) or np.any(ax <= 5):
+            raise PhantomError(f"Phantom: semi_axes_mm must be 3 numbers > 5 mm, got {ax.tolist()}")
+        self.seed = int(seed)
+        self.fov_mm = fov
+        self.fov_center_patient = np.asarray(fov_center_patient, dtype=np.float64).reshape(3)
+        self.semi_axes_mm = ax
+        self.base_y_mm = float(base_y_mm)
+        self.skin_mm = float(skin_mm)
+        self.chest_wall_mm = float(chest_wall_mm)
+        self.uniform_tissue = uniform_tissue
+        self.breast_center_patient = np.array([0.0, self.base_y_mm, 0.0])
+        self.lesion = lesion
+        # texture grid over the breast's bounding box (plus a margin)
+        lo = self.breast_center_patient - np.array([ax[0], ax[1], ax[2]]) - 4.0
+        hi = self.breast_center_patient + np.array([ax[0], 4.0, ax[2]]) + 4.0
+        n_ijk = np.ceil((hi - lo) / TEXTURE_SPACING_MM).astype(int) + 1
+        self._tex_origin = lo
+        self._tex = _texture(self.seed, (int(n_ijk[2]), int(n_ijk[1]), int(n_ijk[0])))
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def breast(cls, seed: int = 0, lesion: Lesion | None = None, **kwargs: object) -> Phantom:
+        """The default breast phantom; ``lesion=None`` gives the paper's 23×14×7 mm box at (10, −15, 5) mm.
+
+        The breast's size varies by up to ±6 % with the seed (``semi_axes_mm`` overrides it).
+        """
+        if lesion is None:
+            lesion = Lesion.box(center_patient=(10.0, -15.0, 5.0), size_mm=(23.0, 14.0, 7.0))
+        if "semi_axes_mm" not in kwargs:
+            rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xB4EA]))
+            kwargs["semi_axes_mm"] = np.array([75.0, 95.0, 65.0]) * rng.uniform(0.94, 1.06, 3)
+        ph = cls(seed=seed, lesion=lesion, **kwargs)  # type: ignore[arg-type]
+        if not bool(ph.contains(lesion.center_patient[None, :])[0]):
+            raise PhantomError(f"lesion centre {lesion.center_patient.tolist()} mm is outside the breast")
+        return ph
+
+    @classmethod
+    def uniform(cls, tissue: Tissue = Tissue.FIBROGLANDULAR, **kwargs: object) -> Phantom:
+        """Homogeneous tissue filling the whole field of view, no lesion: for physics checks."""
+        return cls(uniform_tissue=Tissue(tissue), lesion=None, **kwargs)  # type: ignore[arg-type]
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def fov(self) -> tuple[FloatArray, FloatArray]:
+        """(lower corner, upper corner) of the field of view in patient mm."""
+        half = 0.5 * self.fov_mm
+        return self.fov_center_patient - half, self.fov_center_patient + half
+
+    def in_fov(self, points_patient: ArrayLike) -> np.ndarray:
+        P, shape = _points(points_patient)
+        lo, hi = self.fov
+        return np.asarray(np.all((P >= lo) & (P <= hi), axis=1).reshape(shape))
+
+    def _ellipsoid(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inside the breast, approximate depth below the skin in mm)."""
+        rel = (P - self.breast_center_patient) / self.semi_axes_mm
+        F = np.einsum("ij,ij->i", rel, rel) - 1.0
+        grad = 2.0 * rel / self.semi_axes_mm
+        g = np.sqrt(np.einsum("ij,ij->i", grad, grad))
+        depth = np.where(g > 1e-9, -F / np.maximum(g, 1e-9), 1e3)
+        anterior = P[:, 1] <= self.base_y_mm
+        return (F <= 0) & anterior, depth
+
+    def _fg_density(self, P: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Fibroglandular volume fraction in [0, 1] (the rest of the breast is fat)."""
+        idx = (P - self._tex_origin) / TEXTURE_SPACING_MM
+        coords = np.stack([idx[:, 2], idx[:, 1], idx[:, 0]])
+        g = ndimage.map_coordinates(self._tex, coords, order=1, mode="nearest", prefilter=False)
+        rel = (P - self.breast_center_patient) / self.semi_axes_mm
+        # more gland centrally and behind the nipple, a fat layer under the skin and at the chest wall
+        central = 1.2 - 2.2 * (rel[:, 0] ** 2 + rel[:, 2] ** 2)
+        logit = 1.9 * g + central - 3.5 * np.exp(-np.maximum(depth, 0.0) / 7.0)
+        logit -= 2.5 * np.exp(-np.maximum(self.base_y_mm - P[:, 1], 0.0) / 6.0)
+        return np.asarray(1.0 / (1.0 + np.exp(-3.0 * logit)))
+
+    def properties_at(self, points_patient: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """``(label, fat_fraction)`` per point: the water-like compartment's :class:`Tissue` (int8) and the
+        fat volume fraction in [0, 1] (fat is its own chemically shifted compartment). Air: label 0, 0."""
+        P, shape = _points(points_patient)
+        n = P.shape[0]
+        if self.uniform_tissue is not None:
+            lab = np.full(n, int(self.uniform_tissue), dtype=np.int8)
+            ff = np.full(n, 1.0 if self.uniform_tissue == Tissue.FAT else 0.0)
+            return lab.reshape(shape), ff.reshape(shape)
+        lab = np.zeros(n, dtype=np.int8)
+        ff = np.zeros(n)
+        inside, depth = self._ellipsoid(P)
+        if inside.any():
+            Pi = P[inside]
+            d = depth[inside]
+            fg = self._fg_density(Pi, d)
+            li = np.where(fg >= 0.5, int(Tissue.FIBROGLANDULAR), int(Tissue.FAT)).astype(np.int8)
+            fi = 1.0 - fg
+            skin = d < self.skin_mm
+            li[skin] = int(Tissue.SKIN)
+            fi[skin] = 0.0
+            if self.lesion is not None:
+                les = self.lesion.contains(Pi)
+                li[les] = int(Tissue.LESION)
+                fi[les] = 0.0
+            # the fat compartment is labelled FAT; gland-dominated points keep their water label
+            lab[inside] = li
+            ff[inside] = fi
+        y = P[:, 1]
+        muscle = (~inside) & (y > self.base_y_mm) & (y <= self.base_y_mm + self.chest_wall_mm)
+        lab[muscle] = int(Tissue.MUSCLE)
+        return lab.reshape(shape), ff.reshape(shape)
+
+    def tissue_at(self, points_patient: ArrayLike) -> np.ndarray:
+        """:class:`Tissue` label (int8) at each point (N, 3) in patient mm (fat/gland by majority)."""
+        lab, _ = self.properties_at(points_patient)
+        return lab
+
+    def contains(self, points_patient: ArrayLike) -> np.ndarray:
+        """True where a point lies in breast tissue (fat, fibroglandular, skin or lesion)."""
+        lab = self.tissue_at(points_patient)
+        return np.asarray(np.isin(lab, [int(t) for t in BREAST_TISSUES]))
+
+    def __repr__(self) -> str:
+        ax = ", ".join(f"{a:.1f}" for a in self.semi_axes_mm)
+        return (f"Phantom(seed={self.seed}, breast semi-axes=({ax}) mm, base y={self.base_y_mm} mm, "
+                f"lesion={self.lesion.kind if self.lesion else None}, fov={self.fov_mm.tolist()} mm)")
