@@ -177,3 +177,10 @@ def test_repr_shows_orientation_and_spacing() -> None:
     assert "orientation=PIR" in repr(Volume(np.zeros((1, 1, 1)), T))
     with pytest.raises(VolumeError, match="3D"):
         Volume(np.zeros((2, 2)), np.eye(4))
+
+
+def test_boolean_masks_interpolate_as_zero_one() -> None:
+    mask = np.zeros((1, 2, 2), dtype=bool)
+    mask[0, 0, 1] = True
+    vol = Volume.from_axes(mask, [0, 0, 0], [1.0, 1.0, 1.0])
+    np.testing.assert_allclose(vol.sample([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), [0.5, 1.0, 0.0])

@@ -36,6 +36,8 @@ def sample_voxel(array: np.ndarray, ijk: ArrayLike, order: int = 1, fill_value: 
     """
     order = _check_order(order)
     a = np.asarray(array)
+    if a.dtype == np.bool_:
+        a = a.view(np.uint8)  # masks interpolate as 0/1
     c = np.asarray(ijk, dtype=np.float64)
     if c.shape[-1:] != (3,):
         raise VolumeError(f"voxel coordinates must have shape (..., 3), got {c.shape}")
