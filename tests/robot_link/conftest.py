@@ -1,0 +1,25 @@
+"""Fixtures: a real simulated controller on a loopback port (port 0) and the real client."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+from robot_link_helpers import FAST
+
+from robot_link import RobotClient, SimController, SimControllerConfig
+
+
+@pytest.fixture()
+def controller() -> Iterator[SimController]:
+    with SimController(SimControllerConfig(port=0, **FAST)) as ctl:
+        yield ctl
+
+
+@pytest.fixture()
+def client(controller: SimController) -> Iterator[RobotClient]:
+    with RobotClient(port=controller.port, timeout_s=2.0) as c:
+        c.wait_for_joint_state(lambda js: True, 2.0)
+        yield c
+
+
