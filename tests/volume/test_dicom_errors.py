@@ -93,6 +93,21 @@ def test_mixed_series_from_two_folders(tmp_path: Path, series: list[Path]) -> No
     refused(series[:3] + other[3:], "mixed series", re.escape(other[3].name))
 
 
+def test_series_uid_picks_one_series_out_of_a_mixed_folder(tmp_path: Path) -> None:
+    a, b = oblique_volume(seed=1), oblique_volume(shape_kji=(3, 4, 4), seed=2)
+    pa = a.to_dicom(tmp_path / "mixed", prefix="a")
+    b.to_dicom(tmp_path / "b")
+    for p in sorted((tmp_path / "b").iterdir()):
+        shutil.copy(p, tmp_path / "mixed" / f"b_{p.name}")
+    (tmp_path / "mixed" / "DICOMDIR").write_bytes(b"skipped by name")
+    refused(tmp_path / "mixed", "mixed series", "2 series among the files", "series_uid=")
+    uid = str(pydicom.dcmread(pa[0]).SeriesInstanceUID)
+    got = Volume.from_dicom(tmp_path / "mixed", series_uid=uid)
+    np.testing.assert_array_equal(got.array, a.array)
+    with pytest.raises(VolumeError, match=r"no file of series 1\.2\.3 among 9 file\(s\); series found: "):
+        Volume.from_dicom(tmp_path / "mixed", series_uid="1.2.3")
+
+
 def test_image_size_mismatch(tmp_path: Path, series: list[Path]) -> None:
     vol = oblique_volume(shape_kji=(6, 4, 7), seed=1)
     small = vol.to_dicom(tmp_path / "small", series_uid=str(pydicom.dcmread(series[0]).SeriesInstanceUID))

@@ -58,16 +58,16 @@ class Volume:
         return cls(np.asarray(array), T)
 
     @classmethod
-    def from_dicom(cls, paths: str | Path | Iterable[str | Path]) -> Volume:
+    def from_dicom(cls, paths: str | Path | Iterable[str | Path], series_uid: str | None = None) -> Volume:
         """Read a single-frame MR/CT series (a folder, one file, or a list of files).
 
         Slices are ordered by IPP projected on the normal (so the voxel frame is right-handed);
         RescaleSlope/Intercept are applied. Raises :class:`VolumeError` naming the file and problem
         (missing IOP/IPP/PixelSpacing, inconsistent spacing, missing slice, mixed series, truncated
-        pixel data, non-orthonormal orientation, unreadable file). See
-        :func:`tracker_core.volume.dicom_io.read_dicom_series`.
+        pixel data, non-orthonormal orientation, unreadable file). ``series_uid`` picks one series out of
+        a folder that holds several. See :func:`tracker_core.volume.dicom_io.read_dicom_series`.
         """
-        array, T, meta = dicom_io.read_dicom_series(paths)
+        array, T, meta = dicom_io.read_dicom_series(paths, series_uid=series_uid)
         return cls(array, T, meta)
 
     def to_dicom(self, folder: str | Path, **kwargs: Any) -> list[Path]:

@@ -51,7 +51,8 @@ def _expand_paths(paths: PathLike | Iterable[PathLike]) -> list[Path]:
     if isinstance(paths, str | os.PathLike):
         p = Path(paths)
         if p.is_dir():
-            files = sorted(q for q in p.iterdir() if q.is_file() and not q.name.startswith("."))
+            files = sorted(q for q in p.iterdir()
+                           if q.is_file() and not q.name.startswith(".") and q.name.upper() != "DICOMDIR")
             if not files:
                 raise VolumeError(f"{p}: folder holds no files")
             return files
@@ -151,7 +152,8 @@ class _Slice:
         return a
 
 
-def read_dicom_series(paths: PathLike | Iterable[PathLike]) -> tuple[np.ndarray, FloatArray, dict[str, Any]]:
+def read_dicom_series(paths: PathLike | Iterable[PathLike], series_uid: str | None = None
+                      ) -> tuple[np.ndarray, FloatArray, dict[str, Any]]:
     """Read a single-frame MR/CT series: ``(array[k, j, i], T_patient_voxel, meta)``.
 
     ``paths`` is a folder (every non-hidden file in it), one file, or an iterable of files. Checks that
@@ -159,15 +161,26 @@ def read_dicom_series(paths: PathLike | Iterable[PathLike]) -> tuple[np.ndarray,
     SeriesInstanceUID agree, that the slice positions are distinct, evenly spaced and on one line (no
     missing slice), and that the pixel data is complete. RescaleSlope/RescaleIntercept are applied:
     the array is float32 when any slice has a slope ≠ 1 or intercept ≠ 0, the stored dtype otherwise.
+    With ``series_uid``, only the files of that series are used (the others need only be readable), so
+    a folder holding several series can be read one series at a time.
     Raises :class:`VolumeError` naming the file and the problem.
     """
     files = _expand_paths(paths)
-    slices = [_Slice(p, _read(p)) for p in files]
+    datasets = [(p, _read(p)) for p in files]
+    if series_uid is not None:
+        found = sorted({str(ds.get("SeriesInstanceUID", "")) for _, ds in datasets})
+        datasets = [(p, ds) for p, ds in datasets if str(ds.get("SeriesInstanceUID", "")) == series_uid]
+        if not datasets:
+            raise VolumeError(f"no file of series {series_uid} among {len(files)} file(s); series found: "
+                              f"{', '.join(found)}")
+    slices = [_Slice(p, ds) for p, ds in datasets]
     ref = slices[0]
     for s in slices[1:]:
         if s.series_uid != ref.series_uid:
+            n_series = len({t.series_uid for t in slices})
             raise VolumeError(f"{s.path}: mixed series: SeriesInstanceUID {s.series_uid or '(none)'} differs from "
-                              f"{ref.series_uid or '(none)'} in {ref.path}")
+                              f"{ref.series_uid or '(none)'} in {ref.path} ({n_series} series among the files; "
+                              "pass series_uid= to read one)")
         if (s.rows, s.cols) != (ref.rows, ref.cols):
             raise VolumeError(f"{s.path}: image size {s.rows} x {s.cols} differs from {ref.rows} x {ref.cols} "
                               f"in {ref.path}")
