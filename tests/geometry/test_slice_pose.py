@@ -244,3 +244,33 @@ def test_nearest_access_i_refuses_what_cannot_be_made_orthonormal(normal: list[f
                                                                   read: list[float], match: str) -> None:
     with pytest.raises(GeometryError, match=match):
         SlicePose.nearest_access_i([0, 0, 0], normal, phase, read)
+
+
+def relabelings(pose: SlicePose) -> list[SlicePose]:
+    """All 8 right-handed (normal, phase, read) labelings of the same plane on the same pixel grid axes."""
+    out = []
+    for n, p, r in ((pose.normal, pose.phase, pose.read), (-pose.normal, pose.read, pose.phase)):
+        for pp, rr in ((p, r), (r, -p), (-p, -r), (-r, p)):
+            out.append(SlicePose(pose.position, n, pp, rr))
+    return out
+
+
+@SETTINGS
+@given(st.one_of(poses(), near_degenerate_poses()))
+def test_exactly_one_labeling_conforms_and_it_is_the_result(pose: SlicePose) -> None:
+    conforming = [c for c in relabelings(pose) if c.is_access_i_conforming()]
+    assert len(conforming) == 1
+    assert conforming[0].allclose(pose.normalized_for_access_i(), atol=1e-12)
+    # every labeling normalises to the same pose
+    for c in relabelings(pose):
+        assert c.normalized_for_access_i().allclose(conforming[0], atol=1e-12)
+
+
+def test_nearest_access_i_with_a_looser_tolerance() -> None:
+    with pytest.raises(GeometryError, match="cosine"):
+        SlicePose.nearest_access_i([0, 0, 0], [0, 0, 1], [1, 0, 0], [0.1, 1, 0])
+    out = SlicePose.nearest_access_i([0, 0, 0], [0, 0, 1], [1, 0, 0], [0.1, 1, 0], tol=0.2)
+    np.testing.assert_allclose(out.rotation.T @ out.rotation, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(out.normal, [0, 0, 1], atol=1e-12)
+    # the nearest rotation splits the skew between phase and read
+    assert 0 < np.degrees(np.arccos(out.phase @ [1, 0, 0])) < 5.71
