@@ -91,3 +91,17 @@ def test_real_multiframe_file_is_refused() -> None:
     path = get_testdata_file("rtdose.dcm")
     with pytest.raises(VolumeError, match=r"rtdose\.dcm: multi-frame image \(NumberOfFrames = 15\)"):
         Volume.from_dicom(path)
+
+
+@pytest.mark.parametrize("name", ["MR_small.dcm", "CT_small.dcm", "J2K_pixelrep_mismatch.dcm"])
+def test_simpleitk_agrees_on_real_files(name: str) -> None:
+    sitk = pytest.importorskip("SimpleITK")
+    path = get_testdata_file(name)
+    img = sitk.ReadImage(path)
+    vol = Volume.from_dicom(path)
+    ni, nj = img.GetSize()[:2]
+    # in-plane voxel corners of the slice (the k spacing of a lone slice is a reader's choice)
+    corners = np.array([(i - 0.5, j - 0.5, 0.0) for i in range(0, ni + 1, 8) for j in range(0, nj + 1, 8)])
+    theirs = np.array([img.TransformContinuousIndexToPhysicalPoint(tuple(c)) for c in corners])
+    np.testing.assert_allclose(vol.voxel_to_patient(corners), theirs, atol=1e-6, rtol=0)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(img).astype(np.float64), vol.array.astype(np.float64))
