@@ -7,9 +7,11 @@ from collections.abc import Iterator
 import pytest
 
 from tracker_core.scanner import AccessIClient, simulator_licence_path
-from tracker_core.scanner.sim_render import StaticWorld, VolumeResliceRenderer, ellipsoid_phantom
+from tracker_core.scanner.sim_render import MRSimRenderer, StaticWorld
 from tracker_core.scanner.sim_server import SimScannerConfig, SimulatedScanner
 
+SMALL_MATRIX = 64
+SMALL_FOV_MM = 192.0
 FAST = SimScannerConfig(port=0, ws_port=0, slice_period_s=0.03, volume_duration_s=0.4, prepare_s=0.01)
 
 
@@ -20,7 +22,8 @@ def world() -> StaticWorld:
 
 @pytest.fixture(scope="session")
 def scanner(world: StaticWorld) -> Iterator[SimulatedScanner]:
-    renderer = VolumeResliceRenderer(ellipsoid_phantom((24, 64, 64), 3.0), world=world)
+    # The real physics renderer, kept small: 6 mm volume voxels, 64×64 slices (set in ``sim`` below).
+    renderer = MRSimRenderer(world, volume_spacing_mm=6.0)
     sim = SimulatedScanner(renderer=renderer, world=world, config=FAST).start()
     yield sim
     sim.stop()
@@ -30,6 +33,11 @@ def scanner(world: StaticWorld) -> Iterator[SimulatedScanner]:
 def sim(scanner: SimulatedScanner, world: StaticWorld) -> Iterator[SimulatedScanner]:
     scanner.reset()
     world.set_needle(None)
+    with scanner.state.lock:
+        for t in scanner.state.templates.values():
+            if t.dimension == "2D":
+                for g in t.groups:
+                    g.base_resolution, g.fov_read_mm = SMALL_MATRIX, SMALL_FOV_MM
     yield scanner
     scanner.reset()
 

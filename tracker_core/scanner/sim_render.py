@@ -201,10 +201,11 @@ def jsonable(obj: Any, max_items: int = 64) -> Any:
 
 class MRSimRenderer:
     """Renders with the physics-based ``tracker_core.mrsim`` simulator, drawing the world's real needle
-    and fiducials. ``simulator`` defaults to ``MRSimulator(Phantom.breast(seed), field_strength_T, seed)``."""
+    and fiducials. ``simulator`` defaults to ``MRSimulator(Phantom.breast(seed), field_strength_T, seed)``;
+    ``volume_spacing_mm`` is the 3D volume's isotropic spacing (1.5 mm: 192×192×128, the paper's)."""
 
     def __init__(self, world: WorldSource | None = None, *, simulator: Any = None, field_strength_T: float = 1.5,
-                 seed: int = 0) -> None:
+                 seed: int = 0, volume_spacing_mm: float = 1.5) -> None:
         mrsim: Any = importlib.import_module("tracker_core.mrsim")
         if not hasattr(mrsim, "MRSimulator"):
             raise ImportError("tracker_core.mrsim has no MRSimulator yet")
@@ -212,6 +213,7 @@ class MRSimRenderer:
         self.world = world
         self.simulator = simulator if simulator is not None else mrsim.MRSimulator(
             mrsim.Phantom.breast(seed=seed), field_strength_T=field_strength_T, seed=seed)
+        self.volume_spacing_mm = float(volume_spacing_mm)
         self._lock = threading.Lock()
         self._count = 0
 
@@ -228,15 +230,16 @@ class MRSimRenderer:
             self._count += 1
             noise_seed = self._count
         fid = self.world.fiducials_patient() if self.world is not None else None
-        res = self.simulator.slice(pose, self._needle(), shape=tuple(shape), spacing=tuple(spacing_mm),
+        res = self.simulator.slice(pose, self._needle(), shape=(int(shape[0]), int(shape[1])),
+                                   spacing=(float(spacing_mm[0]), float(spacing_mm[1])),
                                    thickness_mm=float(thickness_mm), fiducials_patient=fid, noise_seed=noise_seed)
-        truth = {"renderer": "mrsim", **(jsonable(res.truth) if isinstance(res.truth, dict) else
-                                         {"truth": jsonable(res.truth)})}
+        truth = {"renderer": "mrsim", "needle": jsonable(res.truth),
+                 "artifact_pixels": int(np.count_nonzero(res.artifact_mask))}
         return np.asarray(res.image, dtype=np.float32), truth
 
     def render_volume(self) -> Volume:
         fid = self.world.fiducials_patient() if self.world is not None else None
-        vol = self.simulator.volume(needle=self._needle(), fiducials_patient=fid)
+        vol = self.simulator.volume(needle=self._needle(), fiducials_patient=fid, spacing_mm=self.volume_spacing_mm)
         return Volume(np.asarray(vol.array, dtype=np.float32), np.asarray(vol.T_patient_voxel, dtype=np.float64))
 
 

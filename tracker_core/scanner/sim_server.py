@@ -310,6 +310,11 @@ class SimulatedScanner:
         if self._loop is not None:
             asyncio.run_coroutine_threadsafe(self._close_all(1001), self._loop).result(timeout=2.0)
 
+    @property
+    def last_volume(self) -> Volume | None:
+        """The volume the last 3D template delivered (what a client should have assembled)."""
+        return self._volume
+
     def connected_websockets(self) -> int:
         return len(self._conns)
 
