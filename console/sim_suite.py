@@ -1,0 +1,198 @@
+"""``SimSuite``: the simulated MRI suite in-process — the simulated scanner (HTTPS + wss) and, when
+available, the simulated robot controller (OpenIGTLink), sharing one world: the scanner draws the
+needle where the robot REALLY put it (skipped steps included), via the controller's ``truth()``.
+
+Used by ``needle-console sim world``, ``serve`` / ``run --headless`` on the simulated suite, benchmarks
+and tests. Port 0 picks free ports; ``endpoints()`` says where everything listens.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tracker_core.geometry import FloatArray
+from tracker_core.scanner.sim_render import (
+    MRSimRenderer,
+    NeedleState,
+    SliceRenderer,
+    StaticWorld,
+    VolumeResliceRenderer,
+    WorldSource,
+)
+from tracker_core.scanner.sim_server import SimScannerConfig, SimulatedScanner
+
+log = logging.getLogger(__name__)
+
+#: Below this exposed length (mm) the needle is still inside its guide: nothing to draw.
+MIN_EXPOSED_MM = 0.5
+
+
+class ScenarioError(ValueError):
+    """A scenario file the suite cannot use; the message names the file and the field."""
+
+
+@dataclass
+class SimSuiteConfig:
+    host: str = "127.0.0.1"
+    scanner_port: int = 7787
+    ws_port: int = 7788
+    robot_port: int = 18944
+    with_robot: bool = True
+    """Start the simulated robot controller (if ``robot_link.sim_controller`` is importable)."""
+    renderer: str = "mrsim"
+    """``mrsim`` (physics, the default) or ``reslice`` (a static volume, for quick runs)."""
+    slice_period_s: float = 0.289
+    volume_duration_s: float = 4.0
+    volume_spacing_mm: float = 1.5
+    seed: int = 0
+    needle_gauge: int = 14
+    cert_out: Path | None = None
+    robot_initial_steps: list[int] | None = None
+    """Start pose of the simulated robot (whole steps per joint; default home)."""
+
+    def apply_scenario(self, path: str | Path) -> None:
+        """Take the suite's settings from a scenario file: ``seed``, ``needle_gauge`` and a ``scanner``
+        object (``slice_period_s``, ``volume_duration_s``, ``volume_spacing_mm``, ``renderer``). Other
+        keys belong to other parts of the procedure and are left alone."""
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except OSError as exc:
+            raise ScenarioError(f"{p}: cannot read scenario ({exc.strerror})") from exc
+        except json.JSONDecodeError as exc:
+            raise ScenarioError(f"{p}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
+        if not isinstance(data, dict):
+            raise ScenarioError(f"{p}: a scenario must be a JSON object")
+        for key in ("seed", "needle_gauge"):
+            if key in data:
+                if not isinstance(data[key], int) or isinstance(data[key], bool):
+                    raise ScenarioError(f"{p}: {key} must be an integer, got {data[key]!r}")
+                setattr(self, key, int(data[key]))
+        sc = data.get("scanner", {})
+        if not isinstance(sc, dict):
+            raise ScenarioError(f"{p}: scanner must be an object")
+        for key in ("slice_period_s", "volume_duration_s", "volume_spacing_mm"):
+            if key in sc:
+                v = sc[key]
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
+                    raise ScenarioError(f"{p}: scanner.{key} must be a positive number, got {v!r}")
+                setattr(self, key, float(v))
+        if "renderer" in sc:
+            if sc["renderer"] not in ("mrsim", "reslice"):
+                raise ScenarioError(f"{p}: scanner.renderer must be 'mrsim' or 'reslice', got {sc['renderer']!r}")
+            self.renderer = sc["renderer"]
+
+
+class RobotWorld:
+    """A ``WorldSource`` reading the simulated controller's in-process ``truth()``: the real needle (the
+    stretch out of the guide, from the guide tip to the real tip) and the real fiducials."""
+
+    def __init__(self, controller: Any, gauge: int = 14) -> None:
+        self.controller = controller
+        self.gauge = gauge
+
+    def needle(self) -> NeedleState | None:
+        tr = self.controller.truth()
+        guide_tip = np.asarray(tr.T_patient_guide[:3, 3], dtype=np.float64)
+        tip = np.asarray(tr.tip_patient_mm, dtype=np.float64)
+        exposed = float(np.linalg.norm(tip - guide_tip))
+        if exposed < MIN_EXPOSED_MM:
+            return None
+        d = np.asarray(tr.T_patient_guide[:3, 2], dtype=np.float64)
+        return NeedleState(tip_patient=tip, direction_patient=d / np.linalg.norm(d), gauge=self.gauge,
+                           length_mm=exposed, entry_patient=None)
+
+    def fiducials_patient(self) -> FloatArray | None:
+        return np.asarray(self.controller.truth().fiducials_patient_mm, dtype=np.float64)
+
+
+class SimSuite:
+    """Starts and stops the simulated scanner and robot controller together (context manager)."""
+
+    def __init__(self, config: SimSuiteConfig | None = None, *, renderer: SliceRenderer | None = None) -> None:
+        self.config = config or SimSuiteConfig()
+        self.robot: Any = None
+        self.world: WorldSource = StaticWorld()
+        self._renderer = renderer
+        self.scanner: SimulatedScanner | None = None
+        self._lock = threading.Lock()
+
+    def start(self) -> SimSuite:
+        cfg = self.config
+        if cfg.with_robot:
+            try:
+                from robot_link.sim_controller import SimController, SimControllerConfig
+            except ImportError as exc:
+                log.warning("simulated robot controller not available (%s); scanner only", exc)
+            else:
+                self.robot = SimController(SimControllerConfig(host=cfg.host, port=cfg.robot_port, seed=cfg.seed,
+                                                               initial_steps=cfg.robot_initial_steps)).start()
+                self.world = RobotWorld(self.robot, gauge=cfg.needle_gauge)
+        renderer = self._renderer or self._make_renderer()
+        try:
+            self.scanner = SimulatedScanner(renderer=renderer, world=self.world, config=SimScannerConfig(
+                host=cfg.host, port=cfg.scanner_port, ws_port=cfg.ws_port, slice_period_s=cfg.slice_period_s,
+                volume_duration_s=cfg.volume_duration_s)).start()
+        except BaseException:
+            self.stop()
+            raise
+        if cfg.cert_out is not None:
+            Path(cfg.cert_out).write_bytes(self.scanner.certificate.cert_pem)
+        return self
+
+    def _make_renderer(self) -> SliceRenderer:
+        cfg = self.config
+        if cfg.renderer == "mrsim":
+            return MRSimRenderer(self.world, seed=cfg.seed, volume_spacing_mm=cfg.volume_spacing_mm)
+        if cfg.renderer == "reslice":
+            return VolumeResliceRenderer(world=self.world, seed=cfg.seed)
+        raise ValueError(f"SimSuiteConfig.renderer must be 'mrsim' or 'reslice', got {cfg.renderer!r}")
+
+    def stop(self) -> None:
+        if self.scanner is not None:
+            self.scanner.stop()
+            self.scanner = None
+        if self.robot is not None:
+            self.robot.stop()
+            self.robot = None
+
+    def __enter__(self) -> SimSuite:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def scanner_url(self) -> str:
+        assert self.scanner is not None, "SimSuite not started"
+        return self.scanner.base_url
+
+    @property
+    def scanner_ws_url(self) -> str:
+        assert self.scanner is not None, "SimSuite not started"
+        return self.scanner.ws_url
+
+    @property
+    def scanner_cert_pem(self) -> bytes:
+        assert self.scanner is not None, "SimSuite not started"
+        return self.scanner.certificate.cert_pem
+
+    @property
+    def scanner_cert_path(self) -> Path:
+        assert self.scanner is not None, "SimSuite not started"
+        return self.scanner.cert_path
+
+    @property
+    def robot_url(self) -> str | None:
+        return None if self.robot is None else f"igtl://{self.config.host}:{self.robot.port}"
+
+    def endpoints(self) -> dict[str, Any]:
+        return {"scanner": self.scanner_url, "scanner_images": self.scanner_ws_url, "robot": self.robot_url,
+                "scanner_certificate": str(self.config.cert_out or self.scanner_cert_path)}

@@ -1,0 +1,86 @@
+"""The simulated suite: scanner and robot controller share one world; ``sim world`` serves it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from console.sim_suite import ScenarioError, SimSuite, SimSuiteConfig
+from tracker_core.scanner import AccessIClient, simulator_licence_path
+
+pytestmark = pytest.mark.timeout(90)
+ROOT = Path(__file__).resolve().parents[2]
+
+
+INSERTED_30MM = [0, 0, 0, 0, 0, 120]  # insertion joint: 120 steps × 0.25 mm
+
+
+@pytest.mark.parametrize("steps", [None, INSERTED_30MM])
+def test_scanner_draws_the_robots_real_needle_and_fiducials(tmp_path: Path, steps: list[int] | None) -> None:
+    pytest.importorskip("robot_link.sim_controller")
+    cert = tmp_path / "scanner.pem"
+    cfg = SimSuiteConfig(scanner_port=0, ws_port=0, robot_port=0, slice_period_s=0.03, volume_spacing_mm=6.0,
+                         cert_out=cert, robot_initial_steps=steps)
+    with SimSuite(cfg) as suite:
+        assert suite.robot is not None and suite.robot_url is not None
+        c = AccessIClient(suite.scanner_url, ws_url=suite.scanner_ws_url, ca_file=cert)
+        try:
+            assert c.is_active()
+            c.register(simulator_licence_path())
+            truth = c.call("GET", "simulation", "getTruth").value  # simulator-only service
+        finally:
+            c.close()
+        real = suite.robot.truth()
+        assert np.allclose(truth["fiducials_patient_mm"], real.fiducials_patient_mm)
+        world_needle = suite.world.needle()
+        if steps is None:  # at home the needle is inside its guide: nothing to draw
+            assert world_needle is None and truth["needle"] is None
+        else:
+            assert world_needle is not None and world_needle.length_mm == pytest.approx(30.0)
+            assert np.allclose(truth["needle"]["tip_patient_mm"], real.tip_patient_mm)
+            assert np.allclose(truth["needle"]["direction_patient"],
+                               real.T_patient_guide[:3, 2] / np.linalg.norm(real.T_patient_guide[:3, 2]))
+
+
+def test_scenario_settings_and_errors(tmp_path: Path) -> None:
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps({"seed": 4, "needle_gauge": 18, "scanner": {"slice_period_s": 0.1}, "lesion": {}}))
+    cfg = SimSuiteConfig()
+    cfg.apply_scenario(p)
+    assert (cfg.seed, cfg.needle_gauge, cfg.slice_period_s) == (4, 18, 0.1)
+    p.write_text(json.dumps({"scanner": {"slice_period_s": -1}}))
+    with pytest.raises(ScenarioError, match=r"scanner\.slice_period_s"):
+        cfg.apply_scenario(p)
+    p.write_text("{")
+    with pytest.raises(ScenarioError, match="not valid JSON"):
+        cfg.apply_scenario(p)
+
+
+def test_sim_world_command_serves_and_writes_its_certificate(tmp_path: Path) -> None:
+    cert = tmp_path / "cert.pem"
+    proc = subprocess.Popen([sys.executable, "-m", "console.cli", "sim", "world", "--scanner-port", "0",
+                             "--ws-port", "0", "--robot-port", "0", "--renderer", "reslice", "--cert-out", str(cert),
+                             "--run-for", "20"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        assert line.startswith("scanner (Access-i REST): https://127.0.0.1:")
+        url = line.split(": ", 1)[1].strip().removesuffix("/SRC/v2/product/")
+        deadline = time.monotonic() + 5
+        while not cert.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        c = AccessIClient(url, ca_file=cert)  # verifies TLS against the written certificate
+        try:
+            assert c.is_active() and c.version() == "2.0"
+        finally:
+            c.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
