@@ -76,5 +76,5 @@ def test_volume_contract(sim: MRSimulator) -> None:
     assert vol.orientation == "LPS"
     # the fiducial is bright at its centre voxel
     ijk = np.linalg.solve(vol.T_patient_voxel, np.array([100.0, -60.0, 0.0, 1.0]))[:3]
-    i, j, k = (int(round(x)) for x in ijk)
+    i, j, k = (round(float(x)) for x in ijk)
     assert vol.array[k, j, i] > 3 * float(np.median(vol.array[vol.array > 30]))

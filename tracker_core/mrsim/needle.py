@@ -152,20 +152,34 @@ class Needle:
         P = np.asarray(points_patient, dtype=np.float64).reshape(-1, 3)
         b = np.asarray(b0_dir, dtype=np.float64).reshape(3)
         b = b / np.linalg.norm(b)
-        return shaft_and_tip_field(P, self.tip_patient, self.direction_patient, self.length_mm,
-                                   self.radius_mm, b, self.delta_chi)
+        out = shaft_and_tip_field(P, self.tip_patient, self.direction_patient, self.length_mm,
+                                  self.radius_mm, b, self.delta_chi)
+        return np.asarray(out)
+
+    def field_and_inside(self, points_patient: np.ndarray, b0_dir: np.ndarray,
+                         hub_cutoff_mm: float | None = 100.0) -> tuple[np.ndarray, np.ndarray]:
+        """(ΔBz/B0 as float32, inside-metal mask) in one pass; hub terms only within ``hub_cutoff_mm``."""
+        out = shaft_and_tip_field(points_patient, self.tip_patient, self.direction_patient, self.length_mm,
+                                  self.radius_mm, b0_dir, self.delta_chi, hub_cutoff_mm=hub_cutoff_mm,
+                                  return_inside=True)
+        assert isinstance(out, tuple)
+        return out
 
 
 def _tail_integrals(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """∫_t^∞ du (q+u²)^(-3/2), ∫_t^∞ du (q+u²)^(-5/2), ∫_t^∞ u du (q+u²)^(-5/2), in a cancellation-free form."""
-    S = np.sqrt(q + t * t)
-    S3 = S * S * S
+    """∫_t^∞ du (q+u²)^(-3/2), ∫_t^∞ du (q+u²)^(-5/2), ∫_t^∞ u du (q+u²)^(-5/2), in a cancellation-free form.
+
+    For ``t > 0`` (beyond the end of the rod) ``δ = S − t`` is computed as ``q/(S + t)``; for ``t ≤ 0``
+    every term is positive. So float32 is accurate to ~1e-6 relative everywhere outside the metal.
+    """
+    S2 = q + t * t
+    S = np.sqrt(S2)
+    S3 = S2 * S
+    Sp = S + t
     pos = t > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        Sp = S + t
-        # t > 0 (beyond the end): δ = S − t = q/(S+t) avoids cancelling large terms.
-        delta = np.where(pos, q / np.where(Sp > 0, Sp, 1.0), S - t)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         I3 = np.where(pos, 1.0 / (S * Sp), (S - t) / (q * S))
+        delta = q / Sp
         I5_pos = (3 * t + 2 * delta) / (3 * S3 * Sp * (2 * t + delta))
         I5_neg = (2 * S3 - t * (2 * t * t + 3 * q)) / (3 * q * q * S3)
         I5 = np.where(pos, I5_pos, I5_neg)
@@ -174,33 +188,62 @@ def _tail_integrals(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def shaft_and_tip_field(P: np.ndarray, tip: np.ndarray, d: np.ndarray, length: float, a: float,
-                        b: np.ndarray, delta_chi: float) -> np.ndarray:
+                        b: np.ndarray, delta_chi: float, *, hub_cutoff_mm: float | None = None,
+                        return_inside: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """ΔBz/B0 of a finite rod (tip ``tip``, unit axis ``d`` hub→tip, ``length``, radius ``a``) for unit B0 ``b``.
 
-    Points inside the metal get the inside value (Δχ/6)(3cos²θ − 1).
+    Points inside the metal get the inside value (Δχ/6)(3cos²θ − 1). The hub end's terms are only
+    evaluated for points within ``hub_cutoff_mm`` of the hub when given (beyond it their relative size is
+    below ``(r/cutoff)²/4`` of the shaft term at distance r). Computed in float32 relative to the tip.
+    With ``return_inside`` also returns the inside-metal mask.
     """
-    rel = P - tip
-    t = rel @ d
-    rho = rel - t[:, None] * d
-    q = np.einsum("ij,ij->i", rho, rho)
+    f32 = np.float32
+    rel = (np.asarray(P, dtype=np.float64) - tip).astype(f32)
+    x, y, z = rel[:, 0], rel[:, 1], rel[:, 2]
+    dx, dy, dz = (f32(v) for v in d)
+    bx, by, bz = (f32(v) for v in b)
+    t = x * dx + y * dy + z * dz
+    rx, ry, rz = x - t * dx, y - t * dy, z - t * dz
+    q = rx * rx + ry * ry + rz * rz
     cb = float(b @ d)
-    s2 = max(0.0, 1.0 - cb * cb)
-    rb = rho @ b
-    inside = (q < a * a) & (t <= 0) & (t >= -length)
-    qs = np.maximum(q, 1e-6 * a * a)
-    I3a, I5a, J5a = _tail_integrals(t, qs)
-    I3b, I5b, J5b = _tail_integrals(t + length, qs)
-    I3, I5, J5 = I3a - I3b, I5a - I5b, J5a - J5b
-    transverse = 0.25 * delta_chi * a * a * (3 * rb * (rb * I5 + cb * J5) - s2 * I3)
-    # End-face charges: + at the tip, − at the hub (axial magnetisation M·cosθ).
-    soft = TIP_SOFTENING * a * a
-    rel_h = rel + length * d
-    R2t = np.einsum("ij,ij->i", rel, rel) + soft
-    R2h = np.einsum("ij,ij->i", rel_h, rel_h) + soft
-    axial = 0.25 * delta_chi * a * a * cb * ((rel @ b) / (R2t * np.sqrt(R2t)) - (rel_h @ b) / (R2h * np.sqrt(R2h)))
-    out = transverse + axial
-    out[inside] = delta_chi / 6.0 * (3 * cb * cb - 1)
-    return np.asarray(out)
+    s2 = f32(max(0.0, 1.0 - cb * cb))
+    rb = rx * bx + ry * by + rz * bz
+    a2 = f32(a * a)
+    L = f32(length)
+    inside = (q < a2) & (t <= 0) & (t >= -L)
+    qs = np.maximum(q, f32(1e-6) * a2)
+    I3, I5, J5 = _tail_integrals(t, qs)
+    soft = f32(TIP_SOFTENING) * a2
+    R2t = x * x + y * y + z * z + soft
+    relb = x * bx + y * by + z * bz
+    k = f32(0.25 * delta_chi * a * a)
+    axial = f32(cb) * relb / (R2t * np.sqrt(R2t))
+    hub_idx: np.ndarray | None = None
+    if hub_cutoff_mm is None:
+        hub_idx = None
+        th = t + L
+        I3b, I5b, J5b = _tail_integrals(th, qs)
+        I3 = I3 - I3b
+        I5 = I5 - I5b
+        J5 = J5 - J5b
+        R2h = R2t + L * (2 * t + L)
+        axial = axial - f32(cb) * (relb + L * f32(cb)) / (R2h * np.sqrt(R2h))
+    else:
+        R2h_all = R2t + L * (2 * t + L)
+        hub_idx = np.flatnonzero(R2h_all < f32(hub_cutoff_mm) ** 2)
+    out = k * (3 * rb * (rb * I5 + f32(cb) * J5) - s2 * I3 + axial)
+    if hub_idx is not None and hub_idx.size:
+        th = t[hub_idx] + L
+        qh = qs[hub_idx]
+        I3b, I5b, J5b = _tail_integrals(th, qh)
+        rbh = rb[hub_idx]
+        R2h = R2t[hub_idx] + L * (2 * t[hub_idx] + L)
+        axh = f32(cb) * (relb[hub_idx] + L * f32(cb)) / (R2h * np.sqrt(R2h))
+        out[hub_idx] -= k * (3 * rbh * (rbh * I5b + f32(cb) * J5b) - s2 * I3b + axh)
+    out[inside] = f32(delta_chi / 6.0 * (3 * cb * cb - 1))
+    if return_inside:
+        return out, inside
+    return out
 
 
 def infinite_cylinder_field(r_mm: ArrayLike, phi_rad: ArrayLike, theta_rad: float, a_mm: float,

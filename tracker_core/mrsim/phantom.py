@@ -97,6 +97,34 @@ def _texture(seed: int, shape_kji: tuple[int, int, int]) -> np.ndarray:
     return field
 
 
+def _trilinear(grid: np.ndarray, idx_ijk: np.ndarray) -> np.ndarray:
+    """Trilinear interpolation of ``grid[k, j, i]`` at fractional indices (N, 3) in (i, j, k), clamped."""
+    nk, nj, ni = grid.shape
+    f = grid.ravel()
+    x = np.clip(idx_ijk[:, 0], 0.0, ni - 1.001)
+    y = np.clip(idx_ijk[:, 1], 0.0, nj - 1.001)
+    z = np.clip(idx_ijk[:, 2], 0.0, nk - 1.001)
+    i0 = x.astype(np.int64)
+    j0 = y.astype(np.int64)
+    k0 = z.astype(np.int64)
+    fx = (x - i0).astype(np.float32)
+    fy = (y - j0).astype(np.float32)
+    fz = (z - k0).astype(np.float32)
+    base = (k0 * nj + j0) * ni + i0
+    sj, sk = ni, nj * ni
+    c00 = f[base]
+    c00 = c00 + (f[base + 1] - c00) * fx
+    c10 = f[base + sj]
+    c10 = c10 + (f[base + sj + 1] - c10) * fx
+    c01 = f[base + sk]
+    c01 = c01 + (f[base + sk + 1] - c01) * fx
+    c11 = f[base + sk + sj]
+    c11 = c11 + (f[base + sk + sj + 1] - c11) * fx
+    c00 = c00 + (c10 - c00) * fy
+    c01 = c01 + (c11 - c01) * fy
+    return np.asarray(c00 + (c01 - c00) * fz)
+
+
 class Phantom:
     """A breast phantom; build one with :meth:`breast` (or :meth:`uniform` for physics checks)."""
 
@@ -163,23 +191,28 @@ class Phantom:
         return np.asarray(np.all((P >= lo) & (P <= hi), axis=1).reshape(shape))
 
     def _ellipsoid(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(inside the breast, approximate depth below the skin in mm)."""
-        rel = (P - self.breast_center_patient) / self.semi_axes_mm
-        F = np.einsum("ij,ij->i", rel, rel) - 1.0
-        grad = 2.0 * rel / self.semi_axes_mm
-        g = np.sqrt(np.einsum("ij,ij->i", grad, grad))
-        depth = np.where(g > 1e-9, -F / np.maximum(g, 1e-9), 1e3)
+        """(inside the breast, approximate depth below the skin in mm: −F/|∇F| for F = Σ(x/s)² − 1)."""
+        c = self.breast_center_patient
+        s = self.semi_axes_mm
+        X = (P[:, 0] - c[0]) / s[0]
+        Y = (P[:, 1] - c[1]) / s[1]
+        Z = (P[:, 2] - c[2]) / s[2]
+        F = X * X + Y * Y + Z * Z - 1.0
+        gx, gy, gz = X / s[0], Y / s[1], Z / s[2]
+        g = 2.0 * np.sqrt(gx * gx + gy * gy + gz * gz)
+        depth = -F / np.maximum(g, 1e-9)
         anterior = P[:, 1] <= self.base_y_mm
         return (F <= 0) & anterior, depth
 
     def _fg_density(self, P: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Fibroglandular volume fraction in [0, 1] (the rest of the breast is fat)."""
-        idx = (P - self._tex_origin) / TEXTURE_SPACING_MM
-        coords = np.stack([idx[:, 2], idx[:, 1], idx[:, 0]])
-        g = ndimage.map_coordinates(self._tex, coords, order=1, mode="nearest", prefilter=False)
-        rel = (P - self.breast_center_patient) / self.semi_axes_mm
+        g = _trilinear(self._tex, (P - self._tex_origin) * (1.0 / TEXTURE_SPACING_MM))
+        c = self.breast_center_patient
+        s = self.semi_axes_mm
+        X = (P[:, 0] - c[0]) / s[0]
+        Z = (P[:, 2] - c[2]) / s[2]
         # more gland centrally and behind the nipple, a fat layer under the skin and at the chest wall
-        central = 1.2 - 2.2 * (rel[:, 0] ** 2 + rel[:, 2] ** 2)
+        central = 1.2 - 2.2 * (X * X + Z * Z)
         logit = 1.9 * g + central - 3.5 * np.exp(-np.maximum(depth, 0.0) / 7.0)
         logit -= 2.5 * np.exp(-np.maximum(self.base_y_mm - P[:, 1], 0.0) / 6.0)
         return np.asarray(1.0 / (1.0 + np.exp(-3.0 * logit)))

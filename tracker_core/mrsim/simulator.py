@@ -34,7 +34,6 @@ from .needle import Needle
 from .phantom import Phantom
 from .sampling import (
     counts_along,
-    field_envelope_hz,
     fine_radius_mm,
     segment_slab_distance,
     strata,
@@ -100,7 +99,13 @@ class SliceResult:
 
 @dataclass
 class _Pattern:
-    """Sub-sample offsets of one pixel class: (du, dv) in pixels, w in mm, per-sample weight."""
+    """Sub-sample offsets of one pixel group: (du, dv) in pixels, w in mm, and the weight of each sample.
+
+    ``profile``: weight each spin by the slice profile at its shifted position (the fine patterns cover
+    the slab and its edges); otherwise the three coarse strata inside the slab count 1/3 each.
+    ``nearest``: splat each spin to the nearest pixel (sub-pixel samples) or linearly between two
+    (one sample standing for the whole pixel).
+    """
 
     du: np.ndarray
     dv: np.ndarray
@@ -110,15 +115,52 @@ class _Pattern:
     nearest: bool
 
 
-def _pattern(nu: int, nv: int, nw: int, w_half: float, thickness: float, profile: bool) -> _Pattern:
+def _coarse_pattern(half: float) -> _Pattern:
+    return _Pattern(np.zeros(3), np.zeros(3), np.array([-2.0 * half / 3.0, 0.0, 2.0 * half / 3.0]), 1.0 / 3.0,
+                    profile=False, nearest=False)
+
+
+def _grid_pattern(nu: int, nv: int, nw: int, w_half: float, thickness: float) -> _Pattern:
     su, sv = strata(nu), strata(nv)
     sw = strata(nw) * (2.0 * w_half)
     U, V, W = np.meshgrid(su, sv, sw, indexing="ij")
-    if profile:
-        weight = (2.0 * w_half / nw) / thickness / (nu * nv)
+    weight = (2.0 * w_half / nw) / thickness / (nu * nv)
+    return _Pattern(U.ravel(), V.ravel(), W.ravel(), weight, profile=True, nearest=True)
+
+
+def _needle_pattern(level: int, ext: float, e: np.ndarray, col_sp: float, row_sp: float, half: float,
+                    edge: float, thickness: float) -> _Pattern:
+    """Sub-samples for a pixel near the needle (``e``: needle axis in slice axes (u, v, w), unit).
+
+    Level 1: 0.5 mm steps; level 2: 0.3 mm; level 3 (the tip): 0.3 mm in every direction. Along the
+    shaft the field does not change, so an axis nearly parallel to the needle gets one or two samples; the
+    through-plane range covers the slab, its edges and the slice-select shift ``ext`` (mm).
+    """
+    step = 0.5 if level == 1 else 0.3
+    w_half = half + 2.0 * edge + ext
+    euv = math.hypot(float(e[0]), float(e[1]))
+    if level == 3:
+        nu = math.ceil(col_sp / step)
+        nv = math.ceil(row_sp / step)
+        dw = step
     else:
-        weight = 1.0 / (nu * nv * nw)
-    return _Pattern(U.ravel(), V.ravel(), W.ravel(), weight, profile, nearest=(nu * nv > 1 or profile))
+        dw = min(0.5, step / max(euv, 1e-3))
+        if euv < 0.5:
+            nu = max(1, math.ceil(col_sp / step * math.sqrt(max(0.0, 1.0 - float(e[0]) ** 2))))
+            nv = max(1, math.ceil(row_sp / step * math.sqrt(max(0.0, 1.0 - float(e[1]) ** 2))))
+        else:
+            m = 0 if abs(float(e[0])) >= abs(float(e[1])) else 1
+            o = 1 - m
+            n_along = 1 if abs(float(e[o])) < 0.15 * abs(float(e[m])) else 2
+            sp_o = (col_sp, row_sp)[o]
+            n_across = max(1, math.ceil(sp_o * abs(float(e[m])) / euv / step))
+            nu, nv = (n_along, n_across) if m == 0 else (n_across, n_along)
+    nw = max(3, math.ceil(2.0 * w_half / dw))
+    return _grid_pattern(nu, nv, nw, w_half, thickness)
+
+
+#: Slice-select extensions (mm) the fine patterns are built for; a pixel takes the next one up.
+_EXT_BINS = (0.3, 1.0, 2.0, 3.5)
 
 
 def _slice_profile(z: np.ndarray, half: float, edge: float) -> np.ndarray:
@@ -210,50 +252,60 @@ class MRSimulator:
                           * needle.field_relative(points_patient, self.b0_dir_patient))
 
     # ------------------------------------------------------------------ sample evaluation
-    def _spins(self, P: np.ndarray, needle: Needle | None, fiducials: np.ndarray | None, fid_r: float,
-               params: SequenceParams, needle_field: bool = True
+    def _spins(self, P: np.ndarray, bg_hz: np.ndarray | None, coil: np.ndarray | None, needle: Needle | None,
+               fiducials: np.ndarray | None, fid_r: float, params: SequenceParams, needle_field: bool = True
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Spins at sample points: ``(sample index, complex signal, Δf in Hz, inside-metal flag per sample)``.
+        """Spins at sample points ``P`` (N, 3) with the smooth maps ``bg_hz`` and ``coil`` given per sample
+        (``None``: evaluated here at the tissue points).
 
-        Each sample gives up to two spins (water-like and fat compartments); empty ones are dropped.
+        Returns ``(sample index, complex signal, Δf in Hz, inside-metal flag per sample)``; each tissue
+        sample gives up to two spins (water-like and fat compartments), empty ones are dropped.
         """
         lab, ff = self.phantom.properties_at(P)
-        lab = lab.copy()
-        ff = ff.copy()
         if fiducials is not None and len(fiducials):
+            lab = lab.copy()
+            ff = ff.copy()
             for c in fiducials:
-                d = P - c
-                m = np.einsum("ij,ij->i", d, d) <= fid_r * fid_r
+                dx, dy, dz = P[:, 0] - c[0], P[:, 1] - c[1], P[:, 2] - c[2]
+                m = dx * dx + dy * dy + dz * dz <= fid_r * fid_r
                 lab[m] = int(Tissue.FIDUCIAL)
                 ff[m] = 0.0
-        metal = np.zeros(P.shape[0], dtype=bool)
-        if needle is not None:
-            metal = needle.inside(P)
-            lab[metal] = int(Tissue.NEEDLE)
-            ff[metal] = 0.0
         wl = np.where(lab == int(Tissue.FAT), int(Tissue.FIBROGLANDULAR), lab)
         w_amp = (1.0 - ff) * self._pd[wl]
         f_amp = ff * self._pd[int(Tissue.FAT)]
-        wm = np.flatnonzero(w_amp > 0.01)
-        fm = np.flatnonzero(f_amp > 0.01)
-        idx = np.concatenate([wm, fm])
-        if idx.size == 0:
-            return idx, np.zeros(0, np.complex64), np.zeros(0), metal
-        Pu = P[idx]
-        df_s = self.background_offresonance_hz(Pu)
-        if needle is not None and needle_field:
-            df_s = df_s + self.needle_offresonance_hz(needle, Pu)
-        df_s[wm.size:] += self._fat_shift
-        t1 = np.concatenate([self._t1[wl[wm]], np.full(fm.size, self._t1[int(Tissue.FAT)])])
-        t2 = np.concatenate([self._t2[wl[wm]], np.full(fm.size, self._t2[int(Tissue.FAT)])])
-        amp = np.concatenate([w_amp[wm], f_amp[fm]]) * self.coil_sensitivity(Pu) * self.signal_scale
+        tissue = np.flatnonzero((w_amp > 0.01) | (f_amp > 0.01))
+        metal = np.zeros(P.shape[0], dtype=bool)
+        if tissue.size == 0:
+            return tissue, np.zeros(0, np.complex64), np.zeros(0), metal
+        wa = w_amp[tissue]
+        fa = f_amp[tissue]
+        Pt = P[tissue]
+        df = (self.background_offresonance_hz(Pt) if bg_hz is None else bg_hz[tissue]).astype(np.float32)
+        coil_t = self.coil_sensitivity(Pt) if coil is None else coil[tissue]
+        if needle is not None:
+            fr, ins = needle.field_and_inside(Pt, self.b0_dir_patient, hub_cutoff_mm=100.0)
+            if needle_field:
+                df = (df + np.float32(GAMMA_BAR_HZ_PER_T * self.field_strength_T) * fr).astype(np.float32)
+            metal[tissue[ins]] = True
+            wa = np.where(ins, 0.0, wa)
+            fa = np.where(ins, 0.0, fa)
+        wm = np.flatnonzero(wa > 0.01)
+        fm = np.flatnonzero(fa > 0.01)
+        loc = np.concatenate([wm, fm])
+        idx = tissue[loc]
+        df_s = df[loc]
+        df_s[wm.size:] += np.float32(self._fat_shift)
+        wl_t = wl[tissue]
+        t1 = np.concatenate([self._t1[wl_t[wm]], np.full(fm.size, self._t1[int(Tissue.FAT)])])
+        t2 = np.concatenate([self._t2[wl_t[wm]], np.full(fm.size, self._t2[int(Tissue.FAT)])])
+        amp = np.concatenate([wa[wm], fa[fm]]) * coil_t[loc] * self.signal_scale
         flip = math.radians(params.flip_deg)
         if params.kind == "bssfp":
             sig = bssfp_signal(t1, t2, flip, params.TR_ms, params.TE_ms, df_s, math.radians(params.phase_cycle_deg))
         else:
             sig = gre_signal(t1, 0.6 * t2, flip, params.TR_ms, params.TE_ms, df_s)
         sig *= amp.astype(np.float32)
-        return idx, sig, df_s, metal
+        return idx, sig, df_s.astype(np.float64), metal
 
     # ------------------------------------------------------------------ 2D slices
     def slice(self, pose: SlicePose, needle: Needle | None = None, *, shape: tuple[int, int] = (192, 192),
@@ -286,21 +338,20 @@ class MRSimulator:
         thk = float(thickness_mm)
         half = 0.5 * thk
         edge = 0.1 * thk
+        npx = rows * cols
         uu, vv = np.meshgrid(np.arange(cols, dtype=np.float64), np.arange(rows, dtype=np.float64))
         pu, pv = uu * col_sp, vv * row_sp  # pixel centres, slice-frame mm
-        cls = np.zeros((rows, cols), dtype=np.int8)
-        # pattern 0: three strata over [−half, half] (w at −2h/3, 0, 2h/3), weights 1/3, no profile.
-        patterns: dict[int, _Pattern] = {}
-        patterns[0] = _Pattern(np.zeros(3), np.zeros(3), np.array([-2 * half / 3, 0.0, 2 * half / 3]),
-                               1.0 / 3.0, profile=False, nearest=False)
-        near_field = np.zeros((rows, cols), dtype=bool)
+        centres = origin + pu.reshape(-1, 1) * R[0] + pv.reshape(-1, 1) * R[1]
+        # smooth maps once per pixel (they change little over a pixel and the slab)
+        maps = (self.background_offresonance_hz(centres), self.coil_sensitivity(centres))
+        level = np.zeros(npx, dtype=np.int8)
+        groups: list[tuple[np.ndarray, _Pattern, bool]] = []
         D = np.full((rows, cols), np.inf)
         r2 = 0.0
         if needle is not None:
-            b = self.b0_dir_patient
             d = needle.direction_patient
             a = needle.radius_mm
-            cb = float(abs(d @ b))
+            cb = float(abs(d @ self.b0_dir_patient))
             sin2 = max(0.0, 1.0 - cb * cb)
             df0 = GAMMA_BAR_HZ_PER_T * self.field_strength_T * abs(needle.delta_chi) / 2.0
             t_ms = params.TR_ms if params.kind == "bssfp" else params.TE_ms
@@ -308,10 +359,8 @@ class MRSimulator:
             r1 = max(fine_radius_mm(max(px, thk / 3.0), a, df0, sin2, cb, t_ms), a + 3.0 * px)
             r2 = max(fine_radius_mm(0.5, a, df0, sin2, cb, t_ms), a + 1.5 * px)
             r_tip = max(r2, fine_radius_mm(0.5, a, df0, 0.0, cb, t_ms) * 1.3, a + 2.0 * px)
-            # Δf below ~0.5 Hz: the needle's field is left out of the coarse samples
+            # beyond r0 the needle's |Δf| < 0.5 Hz and it is left out
             r0 = a * math.sqrt(df0 * max(sin2, 0.5 * cb) / 0.5)
-            ext1 = min(thk, thk * field_envelope_hz(r2, a, df0, sin2, cb) / params.rf_bandwidth_hz)
-            ext2 = min(thk, thk * field_envelope_hz(1.15 * a, a, df0, sin2, cb) / params.rf_bandwidth_hz)
             hub_s = R @ (needle.hub_patient - origin)
             tip_s = R @ (needle.tip_patient - origin)
             e_s = R @ d
@@ -319,49 +368,42 @@ class MRSimulator:
             D = segment_slab_distance(pu, pv, hub_s, e_s, needle.length_mm, H)
             ex_tip = max(0.0, abs(float(tip_s[2])) - H)
             Dtip = np.sqrt((pu - tip_s[0]) ** 2 + (pv - tip_s[1]) ** 2 + ex_tip ** 2)
-            near_field = D < r0
-            cls[D < r1] = 1
-            cls[D < r2] = 2
-            cls[(Dtip < r_tip) & (D < r_tip)] = 3
-            axes = np.eye(3)
-            spc = np.array([col_sp, row_sp, 1.0])
-            w1 = half + 2.0 * edge + ext1
-            w2 = half + 2.0 * edge + ext2
-            nu1, nv1, nw1 = counts_along(axes, spc, e_s, 0.5, isotropic=False)
-            nw1 = max(math.ceil(2 * w1 / 0.5), math.ceil(2 * w1 / 0.5 * math.sqrt(max(0.0, 1 - e_s[2] ** 2))))
-            nu2, nv2, _ = counts_along(axes, spc, e_s, 0.25, isotropic=False)
-            nw2 = max(math.ceil(2 * w2 / 0.5),
-                      math.ceil(2 * w2 / 0.25 * math.sqrt(max(0.0, 1 - e_s[2] ** 2))))
-            patterns[1] = _pattern(nu1, nv1, nw1, w1, thk, profile=True)
-            patterns[2] = _pattern(nu2, nv2, nw2, w2, thk, profile=True)
-            nu3, nv3, _ = counts_along(axes, spc, e_s, 0.25, isotropic=True)
-            patterns[3] = _pattern(nu3, nv3, math.ceil(2 * w2 / 0.25), w2, thk, profile=True)
+            Df = D.ravel()
+            level[Df < r1] = 1
+            level[Df < r2] = 2
+            level[((Dtip < r_tip) & (D < r_tip)).ravel()] = 3
+            # slice-select shift a pixel's spins can have: |Δf| ≤ envelope at its distance from the axis
+            ext = np.minimum(thk, thk * df0 * max(sin2, 0.5 * cb) * (a / np.maximum(Df, 1.15 * a)) ** 2
+                             / params.rf_bandwidth_hz)
+            ext_bin = np.minimum(np.searchsorted(np.array(_EXT_BINS), ext), len(_EXT_BINS))
+            bins = (*_EXT_BINS, thk)
+            for lev in (1, 2, 3):
+                for bi in range(len(bins)):
+                    pix = np.flatnonzero((level == lev) & (ext_bin == bi))
+                    if pix.size:
+                        pat = _needle_pattern(lev, min(bins[bi], thk), e_s, col_sp, row_sp, half, edge, thk)
+                        groups.append((pix, pat, True))
+            coarse = np.flatnonzero(level == 0)
+            near = Df[coarse] < r0
+            groups.append((coarse[~near], _coarse_pattern(half), False))
+            groups.append((coarse[near], _coarse_pattern(half), True))
+        else:
+            groups.append((np.arange(npx), _coarse_pattern(half), False))
         if fids is not None:
-            fd = self._fiducial_pixels(fids, fid_r, origin, R, pu, pv, half)
-            cls[(fd) & (cls < 1)] = 4
-            nu4, nv4, _ = counts_along(np.eye(3), np.array([col_sp, row_sp, 1.0]), np.zeros(3), 0.5, isotropic=True)
-            w4 = half + 2.0 * edge
-            patterns[4] = _pattern(nu4, nv4, math.ceil(2 * w4 / 0.5), w4, thk, profile=True)
-
-        acc_re = np.zeros(rows * cols)
-        acc_im = np.zeros(rows * cols)
-        metal_px = np.zeros(rows * cols)
-        for c, pat in patterns.items():
-            pix = np.flatnonzero(cls.ravel() == c)
-            if pix.size == 0:
-                continue
-            if c == 0 and needle is not None:
-                # far pixels: the needle's field only where it is not negligible
-                far = pix[~near_field.ravel()[pix]]
-                near = pix[near_field.ravel()[pix]]
-                groups = [(far, False), (near, True)]
-            else:
-                groups = [(pix, True)]
-            for gpix, with_field in groups:
-                if gpix.size == 0:
-                    continue
-                self._accumulate(gpix, pat, cols, rows, col_sp, row_sp, origin, R, thk, half, edge, needle,
-                                 fids, fid_r, params, with_field, acc_re, acc_im, metal_px)
+            fd = self._fiducial_pixels(fids, fid_r, origin, R, pu, pv, half).ravel() & (level == 0)
+            if fd.any():
+                # take those pixels out of the coarse groups and sample them at 0.5 mm
+                groups = [(g[~fd[g]], pat, wf) if not pat.profile else (g, pat, wf) for g, pat, wf in groups]
+                fpat = _grid_pattern(math.ceil(col_sp / 0.5), math.ceil(row_sp / 0.5),
+                                     math.ceil((thk + 4 * edge) / 0.5), half + 2 * edge, thk)
+                groups.append((np.flatnonzero(fd), fpat, True))
+        acc_re = np.zeros(npx)
+        acc_im = np.zeros(npx)
+        metal_px = np.zeros(npx)
+        for pix, pat, with_field in groups:
+            if pix.size:
+                self._accumulate(pix, pat, cols, rows, col_sp, row_sp, origin, R, thk, half, edge,
+                                 needle if with_field else None, fids, fid_r, params, maps, acc_re, acc_im, metal_px)
         clean_c = (acc_re + 1j * acc_im).reshape(rows, cols)
         clean = np.abs(clean_c).astype(np.float32)
         rng = self._noise_rng(noise_seed)
@@ -375,8 +417,8 @@ class MRSimulator:
         mask = np.zeros((rows, cols), dtype=bool)
         if needle is not None:
             truth = self._truth(needle, T)
-            mask = self._artifact_mask(clean, cls, D, r2, metal_px.reshape(rows, cols), origin, R, col_sp,
-                                       row_sp, thk, fids, fid_r, params, needle)
+            mask = self._artifact_mask(clean, level.reshape(rows, cols), D, r2, metal_px.reshape(rows, cols),
+                                       origin, R, col_sp, row_sp, half, fids, fid_r, params, maps, needle)
         return SliceResult(image=image, T_patient_pixel=T, pose=pose, spacing=(row_sp, col_sp), thickness_mm=thk,
                            truth=truth, artifact_mask=mask, params=params, field_strength_T=self.field_strength_T,
                            noise_free=clean)
@@ -384,85 +426,89 @@ class MRSimulator:
     def _accumulate(self, pix: np.ndarray, pat: _Pattern, cols: int, rows: int, col_sp: float, row_sp: float,
                     origin: np.ndarray, R: np.ndarray, thk: float, half: float, edge: float,
                     needle: Needle | None, fids: np.ndarray | None, fid_r: float, params: SequenceParams,
-                    with_field: bool, acc_re: np.ndarray, acc_im: np.ndarray, metal_px: np.ndarray) -> None:
+                    maps: tuple[np.ndarray, np.ndarray], acc_re: np.ndarray, acc_im: np.ndarray,
+                    metal_px: np.ndarray, chunk: int = 250_000) -> None:
+        """Add the spins of pixels ``pix`` sampled with ``pat`` into the complex image accumulators."""
         ns = pat.du.size
-        pv_i = (pix // cols).astype(np.float64)
-        pu_i = (pix % cols).astype(np.float64)
-        su = (pu_i[:, None] + pat.du[None, :]).ravel()
-        sv = (pv_i[:, None] + pat.dv[None, :]).ravel()
-        sw = np.broadcast_to(pat.w[None, :], (pix.size, ns)).ravel()
-        P = (origin[None, :] + (su * col_sp)[:, None] * R[0][None, :] + (sv * row_sp)[:, None] * R[1][None, :]
-             + sw[:, None] * R[2][None, :])
-        idx, sig, df, metal = self._spins(P, needle, fids, fid_r, params, needle_field=with_field)
-        if metal.any():
-            np.add.at(metal_px, np.repeat(pix, ns)[metal], 1.0 / ns)
-        if idx.size == 0:
-            return
-        shift = params.readout_sign * df / params.bandwidth_hz_per_px
-        wgt = np.full(idx.size, pat.weight)
-        if pat.profile:
-            w_eff = sw[idx] + df * (thk / params.rf_bandwidth_hz)
-            wgt = wgt * _slice_profile(w_eff, half, edge)
-        u_idx = np.rint(su[idx]).astype(np.int64)
-        v_new = sv[idx] + shift
-        s_re = sig.real.astype(np.float64) * wgt
-        s_im = sig.imag.astype(np.float64) * wgt
-        if pat.nearest:
-            v_idx = np.floor(v_new + 0.5).astype(np.int64)
-            ok = (v_idx >= 0) & (v_idx < rows)
-            flat = v_idx[ok] * cols + u_idx[ok]
-            acc_re += np.bincount(flat, s_re[ok], minlength=rows * cols)
-            acc_im += np.bincount(flat, s_im[ok], minlength=rows * cols)
-        else:
-            v0 = np.floor(v_new).astype(np.int64)
-            f = v_new - v0
-            for vv, ww in ((v0, 1.0 - f), (v0 + 1, f)):
-                ok = (vv >= 0) & (vv < rows)
-                flat = vv[ok] * cols + u_idx[ok]
-                acc_re += np.bincount(flat, s_re[ok] * ww[ok], minlength=rows * cols)
-                acc_im += np.bincount(flat, s_im[ok] * ww[ok], minlength=rows * cols)
+        per = max(1, chunk // ns)
+        for s0 in range(0, pix.size, per):
+            p = pix[s0:s0 + per]
+            pv_i = (p // cols).astype(np.float64)
+            pu_i = (p % cols).astype(np.float64)
+            su = (pu_i[:, None] + pat.du[None, :]).ravel()
+            sv = (pv_i[:, None] + pat.dv[None, :]).ravel()
+            sw = np.broadcast_to(pat.w[None, :], (p.size, ns)).ravel()
+            P = (origin[None, :] + (su * col_sp)[:, None] * R[0][None, :] + (sv * row_sp)[:, None] * R[1][None, :]
+                 + sw[:, None] * R[2][None, :])
+            owner = np.repeat(p, ns)
+            idx, sig, df, metal = self._spins(P, maps[0][owner], maps[1][owner], needle, fids, fid_r, params)
+            if metal.any():
+                metal_px += np.bincount(owner[metal], minlength=metal_px.size) / ns
+            if idx.size == 0:
+                continue
+            shift = params.readout_sign * df / params.bandwidth_hz_per_px
+            s_re = sig.real.astype(np.float64)
+            s_im = sig.imag.astype(np.float64)
+            wgt = pat.weight
+            if pat.profile:
+                w_eff = sw[idx] + df * (thk / params.rf_bandwidth_hz)
+                prof = _slice_profile(w_eff, half, edge) * wgt
+                s_re *= prof
+                s_im *= prof
+            else:
+                s_re *= wgt
+                s_im *= wgt
+            u_idx = owner[idx] % cols
+            v_new = sv[idx] + shift
+            if pat.nearest:
+                v_idx = np.floor(v_new + 0.5).astype(np.int64)
+                ok = (v_idx >= 0) & (v_idx < rows)
+                flat = v_idx[ok] * cols + u_idx[ok]
+                acc_re += np.bincount(flat, s_re[ok], minlength=acc_re.size)
+                acc_im += np.bincount(flat, s_im[ok], minlength=acc_im.size)
+            else:
+                v0 = np.floor(v_new).astype(np.int64)
+                f = v_new - v0
+                for vv, ww in ((v0, 1.0 - f), (v0 + 1, f)):
+                    ok = (vv >= 0) & (vv < rows)
+                    flat = vv[ok] * cols + u_idx[ok]
+                    acc_re += np.bincount(flat, s_re[ok] * ww[ok], minlength=acc_re.size)
+                    acc_im += np.bincount(flat, s_im[ok] * ww[ok], minlength=acc_im.size)
 
-    def _artifact_mask(self, clean: np.ndarray, cls: np.ndarray, D: np.ndarray, r2: float, metal: np.ndarray,
-                       origin: np.ndarray, R: np.ndarray, col_sp: float, row_sp: float, thk: float,
-                       fids: np.ndarray | None, fid_r: float, params: SequenceParams, needle: Needle) -> np.ndarray:
+    def _artifact_mask(self, clean: np.ndarray, level: np.ndarray, D: np.ndarray, r2: float, metal: np.ndarray,
+                       origin: np.ndarray, R: np.ndarray, col_sp: float, row_sp: float, half: float,
+                       fids: np.ndarray | None, fid_r: float, params: SequenceParams,
+                       maps: tuple[np.ndarray, np.ndarray], needle: Needle) -> np.ndarray:
         """The label: pixels near the needle whose signal fell below half the needle-free signal, in the
-        connected components that touch the needle's own footprint."""
+        connected components that touch the needle's own footprint (or its closest approach)."""
         rows, cols = clean.shape
-        region = np.flatnonzero((cls.ravel() >= 1) & (cls.ravel() <= 3))
-        mask = np.zeros(rows * cols, dtype=bool)
+        region = np.flatnonzero(level.ravel() >= 1)
         if region.size == 0:
-            return mask.reshape(rows, cols)
-        # needle-free background of those pixels: coarse samples, no needle at all
-        bg_re = np.zeros(rows * cols)
-        bg_im = np.zeros(rows * cols)
-        half = 0.5 * thk
-        pat0 = _Pattern(np.zeros(3), np.zeros(3), np.array([-2 * half / 3, 0.0, 2 * half / 3]), 1.0 / 3.0,
-                        profile=False, nearest=True)
-        ns = pat0.w.size
-        pv_i = (region // cols).astype(np.float64)
-        pu_i = (region % cols).astype(np.float64)
-        sw = np.broadcast_to(pat0.w[None, :], (region.size, ns)).ravel()
-        su = np.repeat(pu_i, ns)
-        sv = np.repeat(pv_i, ns)
+            return np.zeros((rows, cols), dtype=bool)
+        pat = _coarse_pattern(half)
+        ns = pat.w.size
+        owner = np.repeat(region, ns)
+        sw = np.tile(pat.w, region.size)
+        su = (owner % cols).astype(np.float64)
+        sv = (owner // cols).astype(np.float64)
         P = origin + (su * col_sp)[:, None] * R[0] + (sv * row_sp)[:, None] * R[1] + sw[:, None] * R[2]
-        idx, sig, _, _ = self._spins(P, None, fids, fid_r, params)
-        flat = np.repeat(region, ns)[idx]
-        bg_re += np.bincount(flat, sig.real.astype(np.float64) / 3.0, minlength=rows * cols)
-        bg_im += np.bincount(flat, sig.imag.astype(np.float64) / 3.0, minlength=rows * cols)
-        bg = np.hypot(bg_re, bg_im)
+        idx, sig, _, _ = self._spins(P, maps[0][owner], maps[1][owner], None, fids, fid_r, params)
+        n = rows * cols
+        bg = np.hypot(np.bincount(owner[idx], sig.real.astype(np.float64), minlength=n),
+                      np.bincount(owner[idx], sig.imag.astype(np.float64), minlength=n)) / ns
         floor = 0.02 * self.signal_scale
         img = clean.ravel().astype(np.float64)
-        dark = np.zeros(rows * cols, dtype=bool)
+        dark = np.zeros(n, dtype=bool)
         dark[region] = (bg[region] > floor) & (img[region] < ARTIFACT_FRACTION * bg[region])
-        dark = dark.reshape(rows, cols)
-        seeds = (metal > 0) & dark
+        dark2 = dark.reshape(rows, cols)
+        seeds = (metal > 0) & dark2
         if not seeds.any():
             dmin = float(D.min()) if np.isfinite(D).any() else np.inf
             if dmin < r2:
-                seeds = dark & (D <= dmin + 0.75 * max(col_sp, row_sp) + needle.radius_mm)
+                seeds = dark2 & (D <= dmin + 0.75 * max(col_sp, row_sp) + needle.radius_mm)
         if not seeds.any():
             return np.zeros((rows, cols), dtype=bool)
-        lab, _ = ndimage.label(dark, structure=np.ones((3, 3), dtype=bool))
+        lab, _ = ndimage.label(dark2, structure=np.ones((3, 3), dtype=bool))
         keep = np.unique(lab[seeds])
         keep = keep[keep > 0]
         return np.asarray(np.isin(lab, keep))
@@ -574,7 +620,7 @@ class MRSimulator:
             base = np.stack([i, j, k], 1).astype(np.float64)
             sub = (base[:, None, :] + off[None, :, :]).reshape(-1, 3)
             P = origin + sub * sp
-            idx, sig, df, _ = self._spins(P, needle, fids, fid_r, params)
+            idx, sig, df, _ = self._spins(P, None, None, needle, fids, fid_r, params)
             if idx.size == 0:
                 continue
             wgt = weight * 0.5 * (np.tanh((df + 0.5 * rf) / (0.05 * rf)) - np.tanh((df - 0.5 * rf) / (0.05 * rf)))
