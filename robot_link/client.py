@@ -291,14 +291,14 @@ class RobotClient:
         """
         T = check_transform(T_target, "T_target")
         st, extras = self._command("TGT", transform_message, T, expect="REACHABLE_TARGET", raise_refused=False)
-        if "REACHABLE_TARGET" not in extras:
-            raise RobotProtocolError("TGT_ answered without REACHABLE_TARGET")
-        reach = orthonormalize(extras["REACHABLE_TARGET"])
         if not st.ok:
             d = st.as_dict()
-            d["reachable_target"] = reach.tolist()
+            if "REACHABLE_TARGET" in extras:
+                d["reachable_target"] = orthonormalize(extras["REACHABLE_TARGET"]).tolist()
             raise RobotRefused(str(st.reason), d, "TGT")
-        return st, reach
+        if "REACHABLE_TARGET" not in extras:
+            raise RobotProtocolError("TGT_ accepted without REACHABLE_TARGET")
+        return st, orthonormalize(extras["REACHABLE_TARGET"])
 
     def move_joints(self, steps: ArrayLike) -> Status:
         """``JOINTS_<id>``: absolute set-points in whole steps (MOVE_TO_TARGET or MANUAL)."""

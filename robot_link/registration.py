@@ -66,7 +66,7 @@ class RegistrationResult:
 
 def detect_fiducials(
     volume: ArrayLike, T_patient_voxel: ArrayLike, diameter_mm: float, *, n_sigma: float = 6.0,
-    max_candidates: int = 30, volume_ratio: tuple[float, float] = (0.25, 3.0),
+    max_candidates: int = 100, volume_ratio: tuple[float, float] = (0.25, 3.0),
 ) -> FiducialDetections:
     """Bright spheres of about ``diameter_mm`` in ``volume[k, j, i]``; centres in patient mm.
 

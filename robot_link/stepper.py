@@ -157,7 +157,7 @@ class StepperBank:
                 j.accumulator = 0.0
                 continue
             j.accumulator += j.rate_hz * dt_s
-            n = int(j.accumulator)
+            n = int(j.accumulator + 1e-9)  # float sums of rate·dt must not lose a whole step
             j.accumulator -= n
             affected = self.drop is not None and i in self.drop.joints
             for _ in range(n):

@@ -5,14 +5,14 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from robot_link_helpers import FAST
+from robot_link_helpers import FAST_HZ
 
 from robot_link import RobotClient, SimController, SimControllerConfig
 
 
 @pytest.fixture()
 def controller() -> Iterator[SimController]:
-    with SimController(SimControllerConfig(port=0, **FAST)) as ctl:
+    with SimController(SimControllerConfig(port=0, step_rate_loaded_hz=FAST_HZ, step_rate_unloaded_hz=FAST_HZ)) as ctl:
         yield ctl
 
 

@@ -8,7 +8,7 @@ from robot_link import RobotClient, SimController
 from tracker_core.geometry import invert_transform
 
 #: Fast steppers so motions finish in a few ticks (the real rates are 8 / 30 Hz).
-FAST = {"step_rate_loaded_hz": 4000.0, "step_rate_unloaded_hz": 4000.0}
+FAST_HZ = 4000.0
 
 
 
