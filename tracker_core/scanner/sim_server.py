@@ -118,6 +118,7 @@ class SimulatedScanner:
         self._volume_quant: Quantisation | None = None
         self.records: list[FrameRecord] = []
         self._servers: list[Any] = []
+        self._wake: asyncio.Event | None = None
         self._socks: list[socket.socket] = []
         self.port = 0
         self.ws_port = 0
@@ -237,6 +238,8 @@ class SimulatedScanner:
         if delay > 0:
             await asyncio.sleep(delay)
         reply = self.state.handle(service, call, params)
+        if self._wake is not None:
+            self._wake.set()  # the acquisition loop reacts to start/stop at once instead of polling
         if service == "simulation" and call.lower() == "injectfault" and reply["result"]["success"] \
                 and params.get("kind") == "disconnect":
             await self.disconnect_websockets(float(params.get("refuse_s", 0.0)))
@@ -321,11 +324,14 @@ class SimulatedScanner:
     # ------------------------------------------------------------------------------ acquisition
     async def _acquisition_loop(self) -> None:
         loop = asyncio.get_running_loop()
+        self._wake = asyncio.Event()
         while not self._stopping:
             try:
                 t = self.state.running_template()
                 if t is None:
-                    await asyncio.sleep(0.003)
+                    self._wake.clear()
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._wake.wait(), 0.05)
                     continue
                 if t.dimension == "3D" and not self.state.volume_ready.is_set():
                     await self._prepare_volume(loop)
@@ -420,6 +426,9 @@ class SimulatedScanner:
                     c.queue.get_nowait()  # a slow client loses its oldest frame, not the newest
             c.queue.put_nowait(messages[fmt_c])
             sent = True
+        if sent:  # let the sender tasks write this frame before the next slice's rendering competes for the CPU
+            for _ in range(3):
+                await asyncio.sleep(0)
         self.records.append(FrameRecord(acq.instance_number, acq.group_index, render_s, acq_end.timestamp(), sent))
         if len(self.records) > 10000:
             del self.records[:5000]
