@@ -65,10 +65,10 @@ def dipole_field(mask: ArrayLike, voxel_mm: ArrayLike, b0_dir: ArrayLike, *,
     with np.errstate(divide="ignore", invalid="ignore"):
         kernel = np.float32(1.0 / 3.0) - kb * kb / k2
     kernel[0, 0, 0] = 0.0
-    spec = np.fft.rfftn(m, s=shape_kji)
+    spec = np.fft.rfftn(m, s=shape_kji, axes=(0, 1, 2))
     spec *= kernel
     spec *= np.float32(delta_chi)
-    out = np.fft.irfftn(spec, s=shape_kji)[:nk, :nj, :ni]
+    out = np.fft.irfftn(spec, s=shape_kji, axes=(0, 1, 2))[:nk, :nj, :ni]
     return np.asarray(out, dtype=np.float32)
 
 
