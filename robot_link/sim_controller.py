@@ -279,7 +279,10 @@ class SimController:
                     out.append(self._status_msg(True, None, "motion finished"))
                 self._was_moving = moving
                 if now_m >= next_stream:
-                    next_stream = now_m + self.config.stream_period_s
+                    # Fixed schedule (10 Hz on average); after a stall, restart from now.
+                    next_stream += self.config.stream_period_s
+                    if next_stream < now_m:
+                        next_stream = now_m + self.config.stream_period_s
                     out.extend(self._stream_msgs())
                 if out and not silent:
                     data = pack(*out)

@@ -18,7 +18,9 @@ def controller() -> Iterator[SimController]:
 
 @pytest.fixture()
 def client(controller: SimController) -> Iterator[RobotClient]:
-    with RobotClient(port=controller.port, timeout_s=2.0) as c:
+    # A watchdog longer than the contract's 0.5 s so a loaded CI machine cannot trip it by accident;
+    # the watchdog test uses its own client with the contract's 0.5 s.
+    with RobotClient(port=controller.port, timeout_s=3.0, watchdog_s=1.5) as c:
         c.wait_for_joint_state(lambda js: True, 2.0)
         yield c
 

@@ -169,7 +169,7 @@ def test_emergency_stops_motion_at_once_even_while_another_command_waits() -> No
         assert results  # the concurrent command completed too
 
 
-def test_watchdog_fires_when_the_controller_goes_silent(client: RobotClient, controller: SimController) -> None:
+def test_watchdog_fires_when_the_controller_goes_silent(controller: SimController) -> None:
     events: list[LinkEvent] = []
     got = {k: threading.Event() for k in ("silent", "restored")}
 
@@ -178,16 +178,17 @@ def test_watchdog_fires_when_the_controller_goes_silent(client: RobotClient, con
         if ev.kind in got:
             got[ev.kind].set()
 
-    client.subscribe("event", on_event)
-    assert client.sim_inject("disconnect", duration_s=1.2).ok
-    assert got["silent"].wait(3.0), events
-    assert not client.link_ok
-    with pytest.raises(RobotDisconnected):
-        client.set_state("MANUAL")
-    assert got["restored"].wait(5.0), events
-    assert client.link_ok
-    assert [e.kind for e in events][:2] == ["silent", "restored"]
-    assert client.set_state("MANUAL").ok
+    with RobotClient(port=controller.port, watchdog_s=0.5) as client:  # the contract's 0.5 s
+        client.subscribe("event", on_event)
+        assert client.sim_inject("disconnect", duration_s=1.2).ok
+        assert got["silent"].wait(3.0), events
+        assert not client.link_ok
+        with pytest.raises(RobotDisconnected):
+            client.set_state("MANUAL")
+        assert got["restored"].wait(5.0), events
+        assert client.link_ok
+        assert [e.kind for e in events if e.kind != "connected"][:2] == ["silent", "restored"]
+        assert client.set_state("MANUAL").ok
 
 
 def test_closed_link_is_reported(client: RobotClient, controller: SimController) -> None:
