@@ -13,8 +13,17 @@ imported on demand, not here.
 from .classical import ClassicalParams, ClassicalSegmenter
 from .detections import Detection, instances_from_probability
 from .errors import SegmenterError, check_kind
-from .evaluate import CATEGORY_ID, EvalSample, coco_detections, coco_ground_truth, coco_map, yolo_map
-from .model import KIND_CHANNEL, KINDS, NeedleUNet, UNetConfig
+from .evaluate import (
+    CATEGORY_ID,
+    EvalReport,
+    EvalSample,
+    coco_detections,
+    coco_ground_truth,
+    coco_map,
+    evaluate_segmenter,
+    yolo_map,
+)
+from .model import KIND_CHANNEL, KINDS, NeedleUNet, UNetConfig, count_parameters
 from .normalize import ImageError, normalize_image
 from .roi import RegionOfInterest, RoiError
 from .segmenter import (
@@ -35,6 +44,7 @@ __all__ = [
     "ClassicalParams",
     "ClassicalSegmenter",
     "Detection",
+    "EvalReport",
     "EvalSample",
     "ImageError",
     "NeedleSegmenter",
@@ -48,6 +58,8 @@ __all__ = [
     "coco_detections",
     "coco_ground_truth",
     "coco_map",
+    "count_parameters",
+    "evaluate_segmenter",
     "instances_from_probability",
     "load_needle_segmenter",
     "load_segmenter",

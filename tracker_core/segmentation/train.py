@@ -1,4 +1,4 @@
-"""Training loop for :class:`~tracker_core.segmentation.model.NeedleUNet`: BCE + Dice, AdamW, one-cycle LR.
+"""Training loop for :class:`~tracker_core.segmentation.model.NeedleUNet`: BCE + Dice, AdamW, warm-up + cosine LR.
 
 Each sample trains only the head of its own kind (``"axial"`` → channel 0, ``"refined"`` → channel 1); a
 needle-free slice teaches its head to say "nothing here". Augmentation: random flips and transposes (the
@@ -64,7 +64,7 @@ class TrainConfig:
     threads: int = 2
     channels: tuple[int, ...] = (8, 16, 32, 48)
     max_minutes: float | None = None
-    """Stop after the epoch that crosses this wall-clock budget."""
+    """Wall-clock budget: the LR schedule anneals over it and training stops when it is spent."""
 
 
 @dataclass
@@ -132,8 +132,19 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
     model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, math.ceil(len(train_set) / cfg.batch_size))
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch,
-                                                pct_start=0.15)
+    total_steps = cfg.epochs * steps_per_epoch
+    budget_s = None if cfg.max_minutes is None else 60.0 * cfg.max_minutes
+
+    def lr_at(step: int, elapsed_s: float) -> float:
+        # Warm-up then cosine decay over the run; with a time budget the "run" is the budget, so the
+        # learning rate has annealed by the time it is spent, however loaded the machine is.
+        frac = step / total_steps if budget_s is None else max(step / total_steps, elapsed_s / budget_s)
+        frac = min(1.0, frac)
+        warm = min(1.0, (step + 1) / max(1, int(0.05 * total_steps)))
+        return cfg.lr * warm * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+    step = 0
+    out_of_time = False
     result = TrainResult(model=model)
     best_score, best_state = -math.inf, copy.deepcopy(model.state_dict())
     t0 = time.perf_counter()
@@ -150,13 +161,18 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
                 memory_format=torch.channels_last)
             y = torch.from_numpy(np.stack([p[1] for p in pairs]).astype(np.float32))
             k = torch.from_numpy(train_set.kinds[idx].astype(np.int64))
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, time.perf_counter() - t0)
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(model(x), y, k, cfg.dice_weight)
             loss.backward()
             opt.step()
-            sched.step()
-            losses.append(float(loss))
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+            step += 1
+            losses.append(float(loss.detach()))
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
+            if budget_s is not None and time.perf_counter() - t0 > budget_s:
+                out_of_time = True
+                break
         bar.close()
         rec: dict[str, float] = {"epoch": float(epoch + 1), "train_loss": float(np.mean(losses)),
                                  "elapsed_s": time.perf_counter() - t0}
@@ -173,8 +189,8 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
         log.info("%s", msg)
         if progress:
             tqdm.write(msg)
-        if cfg.max_minutes is not None and rec["elapsed_s"] > 60.0 * cfg.max_minutes:
-            log.info("time budget of %.1f min reached after epoch %d", cfg.max_minutes, epoch + 1)
+        if out_of_time:
+            log.info("time budget of %.1f min spent in epoch %d", cfg.max_minutes, epoch + 1)
             break
     model.load_state_dict(best_state)
     result.model = model.eval().to(memory_format=torch.contiguous_format)

@@ -1,0 +1,76 @@
+"""``needle-console bench segmentation``: mask mAP of the shipped model and the classical baseline on the
+held-out synthetic test split, both AP flavours, and inference time per 192×192 slice.
+
+Summary keys (DESIGN.md): ``axial_map50``, ``axial_map50_95``, ``refined_map50``, ``refined_map50_95``
+(pycocotools, native resolution), ``inference_ms_median``; plus ``yolo_*`` (our re-implementation of the
+Ultralytics AP integration), ``classical_*`` (the baseline) and ``forward_ms_median`` (network only).
+
+Extra options (KEY=VALUE): ``n=600`` test slices (``--quick``: 60), ``weights=PATH``,
+``cache=DIR`` (default out/segmentation), ``workers=2``, ``timing_runs=200``, ``threads=2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from tracker_core.segmentation import ClassicalSegmenter, evaluate_segmenter, load_needle_segmenter
+from tracker_core.segmentation.dataset import cached_set
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _extra(args: argparse.Namespace) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for item in getattr(args, "extra", None) or []:
+        if "=" not in item:
+            raise SystemExit(f"bench segmentation: extra option {item!r} is not KEY=VALUE")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    ex = _extra(args)
+    quick = bool(getattr(args, "quick", False))
+    n = int(ex.get("n", 60 if quick else 600))
+    threads = int(ex.get("threads", 2))
+    seg = load_needle_segmenter(ex.get("weights"), num_threads=threads)
+    ds = cached_set("test", n, ex.get("cache", str(REPO / "out" / "segmentation")),
+                    workers=int(ex.get("workers", 2)), progress=False)
+    images, kinds, masks = list(ds.images), ds.kinds, list(ds.masks)
+    unet = evaluate_segmenter(seg, images, kinds, masks)
+    classical = evaluate_segmenter(ClassicalSegmenter(), images, kinds, masks)
+    # Steady-state timing of the whole .segment() call and of the network alone, one slice at a time.
+    runs = int(ex.get("timing_runs", 50 if quick else 200))
+    seg_ms, fwd_ms = [], []
+    x = torch.zeros(1, 1, *ds.images.shape[1:]).contiguous(memory_format=torch.channels_last)
+    for i in range(runs):
+        img = images[i % len(images)]
+        t0 = time.perf_counter()
+        seg.segment(img, kinds[i % len(images)])
+        seg_ms.append(1e3 * (time.perf_counter() - t0))
+        with torch.inference_mode():
+            t0 = time.perf_counter()
+            seg._net(x)
+            fwd_ms.append(1e3 * (time.perf_counter() - t0))
+    summary: dict[str, Any] = unet.summary()
+    summary["inference_ms_median"] = round(float(np.median(seg_ms)), 3)
+    summary["inference_ms_p95"] = round(float(np.percentile(seg_ms, 95)), 3)
+    summary["inference_ms_median_first_pass"] = unet.summary()["inference_ms_median"]
+    summary["forward_ms_median"] = round(float(np.median(fwd_ms)), 3)
+    summary.update(classical.summary(prefix="classical_"))
+    summary.update({"n_slices": len(ds), "n_axial": kinds.count("axial"), "n_refined": kinds.count("refined"),
+                    "n_needle_free": int(sum(1 for m in masks if not m.any())), "torch_threads": threads,
+                    "weights": str(seg.name), "image_shape": list(ds.images.shape[1:])})
+    trials: list[dict[str, Any]] = []
+    for model_name, rep in (("unet", unet), ("classical", classical)):
+        for flavour, res in (("coco", rep.coco), ("yolo", rep.yolo)):
+            for kind, vals in res.items():
+                trials.append({"model": model_name, "ap": flavour, "kind": kind, **vals})
+    return {"trials": trials, "summary": summary}

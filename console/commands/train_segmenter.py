@@ -1,0 +1,172 @@
+"""``needle-console train-segmenter``: regenerate the synthetic data, train, evaluate, ship weights + model card.
+
+Data is cached under ``--cache-dir`` (gitignored ``out/``) as ``{split}_{n}.npz``; delete it to regenerate.
+The weights go to ``--out/needle_unet.pt`` with ``MODEL_CARD.md`` and ``model_card.json`` beside them.
+``--smoke`` is a tiny end-to-end run (seconds to a minute) that writes to ``out/segmentation/smoke`` unless
+``--out`` is given, never over the shipped weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tracker_core.segmentation import (
+    ClassicalSegmenter,
+    NeedleUNet,
+    count_parameters,
+    evaluate_segmenter,
+    load_needle_segmenter,
+    normalize_image,
+    save_weights,
+)
+from tracker_core.segmentation.dataset import SPLITS, SyntheticSet, cached_set, split_ranges_dict
+from tracker_core.segmentation.train import SegmentationArrays, TrainConfig, train
+
+log = logging.getLogger(__name__)
+REPO = Path(__file__).resolve().parents[2]
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--n-train", type=int, default=2400, help="training slices")
+    p.add_argument("--n-val", type=int, default=300, help="validation slices (picks the best epoch)")
+    p.add_argument("--n-test", type=int, default=600, help="held-out test slices (other parameter ranges)")
+    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=4e-3)
+    p.add_argument("--crop", type=int, default=128, help="training crop side in px (0: whole slices)")
+    p.add_argument("--channels", default="8,16,32,48", help="U-Net channels per level, comma-separated")
+    p.add_argument("--minutes", type=float, default=None, help="stop after the epoch that passes this budget")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--workers", type=int, default=2, help="processes generating data")
+    p.add_argument("--cache-dir", default=str(REPO / "out" / "segmentation"), help="where the .npz data goes")
+    p.add_argument("--out", default=None, help="output folder (default static/models; smoke: out/segmentation/smoke)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--smoke", action="store_true", help="a tiny run: 24/8/8 slices, 1 epoch, a 2-level net")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _arrays(ds: SyntheticSet) -> SegmentationArrays:
+    return SegmentationArrays(images=np.stack([normalize_image(im) for im in ds.images]) if len(ds) else
+                              np.zeros((0, 1, 1), np.float32), masks=ds.masks, kinds=ds.kind_index)
+
+
+def _val_score(ds: SyntheticSet):  # type: ignore[no-untyped-def]
+    def score(model: NeedleUNet) -> float:
+        from tracker_core.segmentation import NeedleSegmenter
+
+        rep = evaluate_segmenter(NeedleSegmenter(model), list(ds.images), ds.kinds, list(ds.masks))
+        vals = [rep.coco[k]["map50_95"] for k in rep.coco]
+        log.info("val %s", rep.summary())
+        return float(np.mean(vals)) if vals else 0.0
+    return score
+
+
+def _card_md(card: dict[str, object]) -> str:
+    s = card["scores"]
+    assert isinstance(s, dict)
+    t = s["test"]
+    assert isinstance(t, dict)
+    lines = [
+        "# Model card: needle_unet.pt", "",
+        "Needle susceptibility-artefact segmenter for the three-slice tracker (tracker_core.segmentation).",
+        "Loaded with `torch.load(weights_only=True)` by `tracker_core.segmentation.load_segmenter()`.", "",
+        "## Model", "",
+        f"- Architecture: full-resolution U-Net, channels per level {card['channels']}, two 1×1 heads "
+        "(axial, refined), BatchNorm folded into the convs at load time; instances = connected components of "
+        f"p > {card['threshold']} (lobes within {card['group_px']} px grouped), score = mean probability.",
+        f"- Parameters: {card['n_parameters']:,}; file size {card['file_bytes']:,} bytes.",
+        f"- Training: {card['training']}", "",
+        "## Data (all synthetic, from tracker_core.mrsim; no real scans)", "",
+        f"- Slices: {card['data']}",
+        "- Labels: the simulator's artefact mask (one instance per slice; needle-free slices have none).",
+        "- The test split draws gauges, angles to B0, TR, flip angle, bandwidths, noise, thickness and phantom "
+        "textures from ranges training never sees (see model_card.json → splits and docs/segmentation.md).", "",
+        "## Scores (held-out test split)", "",
+        "COCO = pycocotools mask AP at native resolution; YOLO = our re-implementation of the Ultralytics AP "
+        "integration (trapezoid over 101 interpolated recall points; a perfect model scores 0.995).", "",
+        "| model | axial mAP50 | axial mAP50-95 | refined mAP50 | refined mAP50-95 | median ms/slice |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name in ("unet", "classical"):
+        r = t[name]
+        assert isinstance(r, dict)
+        for flavour, pre in (("COCO", ""), ("YOLO", "yolo_")):
+            lines.append(f"| {name} ({flavour}) | {r.get(pre + 'axial_map50', '–')} | "
+                         f"{r.get(pre + 'axial_map50_95', '–')} | {r.get(pre + 'refined_map50', '–')} | "
+                         f"{r.get(pre + 'refined_map50_95', '–')} | {r.get('inference_ms_median', '–')} |")
+    lines += ["", "Paper (YOLOv8-seg, real scans, `yolo val`): axial 0.822 / 0.346, refined 0.968 / 0.558.", "",
+              f"Timing: {card['timing']}", "",
+              "## Limits", "",
+              "- Trained and tested on simulated bSSFP slices only; performance on real scanner images is not "
+              "validated.",
+              "- One needle per slice in training; several needles in one slice are untested.", ""]
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    progress = not args.no_progress
+    if args.smoke:
+        n_train, n_val, n_test, epochs = 24, 8, 8, 1
+        channels: tuple[int, ...] = (4, 8)
+        out = Path(args.out) if args.out else REPO / "out" / "segmentation" / "smoke"
+        cache = Path(args.cache_dir) / "smoke"
+    else:
+        n_train, n_val, n_test, epochs = args.n_train, args.n_val, args.n_test, args.epochs
+        channels = tuple(int(c) for c in str(args.channels).split(","))
+        out = Path(args.out) if args.out else REPO / "static" / "models"
+        cache = Path(args.cache_dir)
+    t0 = time.perf_counter()
+    train_ds = cached_set("train", n_train, cache, workers=args.workers, progress=progress)
+    val_ds = cached_set("val", n_val, cache, workers=args.workers, progress=progress)
+    test_ds = cached_set("test", n_test, cache, workers=args.workers, progress=progress)
+    t_data = time.perf_counter() - t0
+    cfg = TrainConfig(epochs=epochs, batch_size=args.batch_size, lr=args.lr, crop=args.crop or None,
+                      seed=args.seed, threads=args.threads, channels=channels, max_minutes=args.minutes)
+    result = train(_arrays(train_ds), cfg, val_fn=_val_score(val_ds), progress=progress)
+    weights = save_weights(out / "needle_unet.pt", result.model, meta={
+        "trained_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "best_epoch": result.best_epoch,
+        "n_train": n_train, "smoke": bool(args.smoke)})
+    seg = load_needle_segmenter(weights, num_threads=args.threads)
+    scores: dict[str, dict[str, dict[str, float]]] = {}
+    for split, ds in (("val", val_ds), ("test", test_ds)):
+        scores[split] = {
+            "unet": evaluate_segmenter(seg, list(ds.images), ds.kinds, list(ds.masks)).summary(),
+            "classical": evaluate_segmenter(ClassicalSegmenter(), list(ds.images), ds.kinds,
+                                            list(ds.masks)).summary(),
+        }
+    for split, ds in (("train", train_ds), ("val", val_ds), ("test", test_ds)):
+        (cache / f"{split}_{len(ds)}_coco.json").write_text(json.dumps(ds.to_coco()))
+    card: dict[str, object] = {
+        "file": weights.name, "file_bytes": weights.stat().st_size, "channels": list(channels),
+        "n_parameters": count_parameters(result.model), "threshold": seg.threshold, "group_px": seg.group_px,
+        "data": {"train": n_train, "val": n_val, "test": n_test, "generation_s": round(t_data, 1),
+                 "kinds_train": {k: train_ds.kinds.count(k) for k in ("axial", "refined")},
+                 "needle_free_train": int(sum(1 for m in train_ds.masks if not m.any()))},
+        "splits": split_ranges_dict(),
+        "training": {"epochs_run": len(result.history), "best_epoch": result.best_epoch,
+                     "seconds": round(result.seconds, 1), "config": {k: (list(v) if isinstance(v, tuple) else v)
+                                                                     for k, v in vars(cfg).items()},
+                     "history": result.history, "loss": "BCE + soft Dice (per kind, pooled over the batch)",
+                     "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
+                     "augmentation": "flips, transposes, crops, gamma"},
+        "scores": scores,
+        "timing": {"inference_ms_median_test": scores["test"]["unet"].get("inference_ms_median"),
+                   "threads": args.threads, "machine": f"{platform.processor() or platform.machine()}, "
+                   f"{torch.get_num_threads()} torch threads, shared with other jobs",
+                   "note": "per slice: normalisation + network + connected components"},
+        "splits_seeded_apart": sorted(SPLITS),
+    }
+    (out / "model_card.json").write_text(json.dumps(card, indent=2) + "\n")
+    (out / "MODEL_CARD.md").write_text(_card_md(card))
+    print(json.dumps(scores["test"], indent=2))
+    print(f"weights: {weights} ({weights.stat().st_size} bytes); model card: {out / 'MODEL_CARD.md'}")
+    return 0

@@ -1,0 +1,63 @@
+"""A tiny run of the real training loop and of ``needle-console train-segmenter --smoke`` (seconds)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from console.cli import main as cli_main
+from tracker_core.segmentation import load_needle_segmenter, normalize_image
+from tracker_core.segmentation.dataset import generate_set
+from tracker_core.segmentation.train import SegmentationArrays, TrainConfig, loss_fn, train
+
+
+def test_training_loop_lowers_the_loss_on_simulated_slices() -> None:
+    ds = generate_set("train", 6, progress=False)
+    arrays = SegmentationArrays(images=np.stack([normalize_image(i) for i in ds.images]), masks=ds.masks,
+                                kinds=ds.kind_index)
+    cfg = TrainConfig(epochs=6, batch_size=3, lr=1e-2, crop=64, channels=(4, 8), threads=1, seed=0)
+    res = train(arrays, cfg, progress=False)
+    losses = [h["train_loss"] for h in res.history]
+    assert len(losses) == 6 and all(np.isfinite(losses))
+    assert losses[-1] < losses[0]
+    assert res.best_epoch == 6  # without a validation function the last epoch is kept
+
+
+def test_loss_is_low_for_the_right_head_only() -> None:
+    import torch
+
+    target = torch.zeros(2, 16, 16)
+    target[:, 4:8, 4:8] = 1.0
+    good = torch.full((2, 2, 16, 16), -8.0)
+    good[:, 0, 4:8, 4:8] = 8.0  # head 0 right, head 1 says nothing
+    kinds_axial = torch.tensor([0, 0])
+    kinds_refined = torch.tensor([1, 1])
+    assert float(loss_fn(good, target, kinds_axial)) < 0.01
+    assert float(loss_fn(good, target, kinds_refined)) > 0.9
+
+
+def test_train_segmenter_smoke_writes_loadable_weights_and_a_model_card(tmp_path: Path) -> None:
+    out = tmp_path / "models"
+    rc = cli_main(["train-segmenter", "--smoke", "--out", str(out), "--cache-dir", str(tmp_path / "cache"),
+                   "--workers", "1", "--threads", "1", "--no-progress"])
+    assert rc == 0
+    seg = load_needle_segmenter(out / "needle_unet.pt", num_threads=None)
+    assert seg.config.channels == (4, 8) and seg.meta["smoke"] is True
+    card = json.loads((out / "model_card.json").read_text())
+    assert set(card["scores"]["test"]) == {"unet", "classical"}
+    assert "axial_map50" in card["scores"]["test"]["unet"] or "refined_map50" in card["scores"]["test"]["unet"]
+    assert "Model card" in (out / "MODEL_CARD.md").read_text()
+    coco = json.loads((tmp_path / "cache" / "smoke" / "test_8_coco.json").read_text())
+    assert len(coco["images"]) == 8 and {c["name"] for c in coco["categories"]} == {"axial", "refined"}
+
+
+@pytest.mark.parametrize("bad", [["--crop", "30"]])
+def test_bad_training_options_are_refused(tmp_path: Path, bad: list[str]) -> None:
+    ds = generate_set("train", 2, progress=False)
+    arrays = SegmentationArrays(images=np.stack([normalize_image(i) for i in ds.images]), masks=ds.masks,
+                                kinds=ds.kind_index)
+    with pytest.raises(ValueError, match="multiple"):
+        train(arrays, TrainConfig(epochs=1, crop=int(bad[1]), channels=(4, 8, 8)), progress=False)
