@@ -1,0 +1,245 @@
+"""ThreeSliceTracker end to end on synthetic slab images: full, refined-only and search update paths,
+ROI gating, prior resets and pipelined acquisition."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracker_core.localization import NeedlePrior, TipOffsetTable
+from tracker_core.tracking import (
+    Acquisition,
+    AxisEvent,
+    EstimateEvent,
+    MissEvent,
+    ThreeSliceTracker,
+    TrackerConfig,
+    TrackerError,
+    TrackerEvent,
+    plane_contains_line,
+)
+
+from .synthetic import ThresholdSegmenter, render_slice, unit
+
+ZERO = TipOffsetTable.zero()
+
+
+class World:
+    """The true needle (a flat-ended bar of artifact) and a scanner that renders any slice of it."""
+
+    def __init__(self, entry: np.ndarray, direction: np.ndarray, depth: float, seed: int = 0) -> None:
+        self.entry = np.asarray(entry, float)
+        self.direction = unit(np.asarray(direction, float))
+        self.depth = depth
+        self.rng = np.random.default_rng(seed)
+        self.t = 0.0
+        self.blobs: tuple[tuple[np.ndarray, float], ...] = ()
+
+    @property
+    def tip(self) -> np.ndarray:
+        out: np.ndarray = self.entry + self.depth * self.direction
+        return out
+
+    def acquire(self, acq: Acquisition) -> tuple[np.ndarray, np.ndarray, float]:
+        img, T = render_slice(acq.pose, self.entry, self.tip, rng=self.rng, blobs=self.blobs)
+        self.t += 0.289
+        return img, T, self.t
+
+
+def _fk_prior(world: World, lateral_mm: float = 2.0, turn_deg: float = 2.0) -> NeedlePrior:
+    """The FK's view: the entry off by ``lateral_mm`` and the direction off by ``turn_deg`` (skipped steps)."""
+    a = world.direction
+    w = unit(np.cross(a, [0.3, 0.2, 1.0]))
+    d = unit(a + np.tan(np.radians(turn_deg)) * unit(np.cross(a, w)))
+    return NeedlePrior(world.entry + lateral_mm * w, d, world.depth)
+
+
+def _step(trk: ThreeSliceTracker, world: World) -> tuple[Acquisition, TrackerEvent | None]:
+    acq = trk.next_acquisitions()[0]
+    img, T, t = world.acquire(acq)
+    return acq, trk.on_frame(acq.group, img, T, t)
+
+
+def _tip_error(ev: EstimateEvent, world: World) -> float:
+    return float(np.linalg.norm(ev.estimate.tip_patient - world.tip))
+
+
+def test_full_update_finds_the_needle_despite_a_wrong_prior() -> None:
+    world = World([40.0, 10.0, -5.0], [-1.0, 0.3, 0.4], 45.0)
+    seg = ThresholdSegmenter()
+    trk = ThreeSliceTracker(seg, tip_offset=ZERO, prior=_fk_prior(world, 3.0, 3.0))
+    assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+    assert [a.group for a in trk.next_acquisitions()] == [0, 1, 2]
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "entry" and ev is None  # one cross-section: no axis yet
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "tip" and isinstance(ev, AxisEvent)
+    assert np.degrees(np.arccos(float(ev.axis.direction_patient @ world.direction))) < 1.5
+    # The refined plane is now planned from the axis: it contains the true needle to within the axis error.
+    refined = trk.next_acquisitions()
+    assert [a.purpose for a in refined] == ["refined"]
+    assert plane_contains_line(refined[0].pose, world.entry, world.direction, world.depth) < 1.0
+    acq, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent) and ev.path == "full" and ev.movement is None
+    assert _tip_error(ev, world) < 1.0
+    assert np.linalg.norm(ev.estimate.entry_patient - world.entry) < 1.5
+    assert ev.estimate.confidence > 0.8 and ev.estimate.through_plane_fused
+    assert seg.calls == ["axial", "axial", "refined"]
+    # Every plane the tracker asked for satisfied the Access-i rules.
+    for a in trk.next_acquisitions():
+        assert a.pose.is_access_i_conforming()
+
+
+def test_insertion_along_the_axis_takes_the_refined_only_path_and_moves_the_tip_slice() -> None:
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=1)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
+                            prior=_fk_prior(world))
+    for _ in range(3):
+        _, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent) and ev.next_path == "refined_only"
+    tip_cut_before = trk.planner.plan_cross_sections(trk.predicted_needle()).tip.position.copy()
+    for k in range(4):
+        world.depth += 6.0
+        trk.update_prior(NeedlePrior(_fk_prior(world).entry_patient, _fk_prior(world).direction_patient, world.depth))
+        acqs = trk.next_acquisitions()
+        assert [a.purpose for a in acqs] == ["refined"]
+        # The refined plane, planned from the last estimate advanced by the FK, still holds the needle.
+        assert plane_contains_line(acqs[0].pose, world.entry, world.direction, world.depth) < 1.0
+        _, ev = _step(trk, world)
+        assert isinstance(ev, EstimateEvent) and ev.path == "refined_only"
+        assert ev.movement is not None and ev.movement.kind == "forward"
+        assert ev.movement.axial_mm == pytest.approx(6.0, abs=1.0)
+        assert _tip_error(ev, world) < 1.0, k
+    # The tip cross-section followed the tip: 24 mm deeper along the needle.
+    tip_cut_after = trk.planner.plan_cross_sections(trk.predicted_needle()).tip.position
+    assert float((tip_cut_after - tip_cut_before) @ world.direction) == pytest.approx(24.0, abs=1.5)
+
+
+def test_lateral_movement_in_the_plane_sends_the_tracker_back_to_the_cross_sections() -> None:
+    world = World([10.0, -20.0, 0.0], [0.2, 1.0, 0.3], 50.0, seed=2)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
+                            prior=_fk_prior(world))
+    for _ in range(3):
+        _, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent) and ev.next_path == "refined_only"
+    # The needle is pushed 3 mm sideways within the refined plane (the FK does not know).
+    pose = trk.next_acquisitions()[0].pose
+    w = unit(np.cross(pose.normal, world.direction))
+    world.entry = world.entry + 3.0 * w
+    _, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent) and ev.movement is not None
+    assert ev.movement.moved_laterally and ev.movement.lateral_mm == pytest.approx(3.0, abs=0.8)
+    assert ev.next_path == "full"
+    assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+
+
+def test_needle_leaving_the_plane_triggers_a_bounded_search_that_finds_it() -> None:
+    world = World([0.0, 0.0, 0.0], [1.0, 0.1, 0.2], 60.0, seed=3)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
+                            prior=_fk_prior(world, 1.0, 1.0))
+    for _ in range(3):
+        _, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent)
+    # The needle pivots 5° out of the refined plane about its entry: the tip part leaves the 5 mm slab.
+    n = trk.next_acquisitions()[0].pose.normal
+    world.direction = unit(world.direction + np.tan(np.radians(5.0)) * n)
+    _, ev = _step(trk, world)
+    assert isinstance(ev, MissEvent) and "searching 4" in ev.reason and ev.partial is not None
+    acqs = trk.next_acquisitions()
+    assert [a.purpose for a in acqs] == ["search"] * 4 and {a.group for a in acqs} == {2}
+    events = []
+    for a in acqs:
+        img, T, t = world.acquire(a)
+        events.append(trk.on_frame(a.group, img, T, t))
+    assert events[:3] == [None, None, None]
+    final = events[3]
+    assert isinstance(final, EstimateEvent) and final.path == "search" and final.next_path == "full"
+    # Seen whole in the tilted plane: out of plane by up to its half-slab (2.1 mm here) plus in-plane error.
+    assert _tip_error(final, world) < 3.0
+    # The next update re-estimates the orientation and is accurate again.
+    for _ in range(3):
+        _, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent) and _tip_error(ev, world) < 1.0
+
+
+def test_roi_gating_drops_a_distractor_that_the_segmenter_ranks_first() -> None:
+    world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=4)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), tip_offset=ZERO, prior=_fk_prior(world))
+    # A big dark blob 40 mm from the needle, in every slice near it, larger than the needle's artifact.
+    mid = world.entry + 20 * world.direction
+    cs = trk.planner.plan_cross_sections(trk.predicted_needle())
+    offset = unit(np.cross(world.direction, [0.0, 1.0, 0.0])) * 40.0
+    world.blobs = tuple((p + offset, 9.0) for p in (cs.entry.position, cs.tip.position, mid))
+    events = [_step(trk, world)[1] for _ in range(3)]
+    assert isinstance(events[1], AxisEvent)
+    ev = events[2]
+    assert isinstance(ev, EstimateEvent) and _tip_error(ev, world) < 1.0
+
+
+def test_no_needle_in_view_is_a_miss_with_a_reason() -> None:
+    world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=5)
+    far = NeedlePrior(world.entry + np.array([0.0, 60.0, 0.0]), world.direction, 40.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), tip_offset=ZERO, prior=far)
+    events = [_step(trk, world)[1] for _ in range(3)]
+    assert all(isinstance(e, MissEvent) for e in events)
+    assert isinstance(events[2], MissEvent) and events[2].consecutive_misses == 3
+    assert "refined slice" in events[2].reason
+    assert trk.estimate is None and trk.path == "full"
+
+
+def test_reoriented_prior_restarts_from_the_prior() -> None:
+    world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=6)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
+                            prior=_fk_prior(world))
+    for _ in range(3):
+        _step(trk, world)
+    assert trk.estimate is not None and trk.path == "refined_only"
+    # A pure advance keeps the estimate; a turn of 10° (retract and re-orient) drops it.
+    p = trk.prior
+    assert p is not None
+    trk.update_prior(NeedlePrior(p.entry_patient, p.direction_patient, p.depth_mm + 3.0))
+    assert trk.estimate is not None
+    trk.update_prior(NeedlePrior(p.entry_patient, unit(p.direction_patient + np.array([0.0, 0.18, 0.0])), 10.0))
+    assert trk.estimate is None and trk.axis is None and trk.path == "full"
+    assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+
+
+def test_pipelined_acquisition_with_plans_one_frame_stale_still_tracks_an_insertion() -> None:
+    """The caller plans slice k+1 before slice k is processed (it is being acquired meanwhile)."""
+    world = World([-20.0, -10.0, 30.0], [0.7, 0.3, -0.6], 20.0, seed=7)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), tip_offset=ZERO, prior=_fk_prior(world))
+    pending: tuple[Acquisition, np.ndarray, np.ndarray, float] | None = None
+    errors = []
+    for _ in range(18):
+        acq = trk.next_acquisitions()[0]  # planned before the previous frame is processed
+        frame = (acq, *world.acquire(acq))
+        if pending is not None:
+            a, img, T, t = pending
+            ev = trk.on_frame(a.group, img, T, t)
+            if isinstance(ev, EstimateEvent):
+                errors.append(_tip_error(ev, world))
+        pending = frame
+        world.depth += 1.0  # a slow continuous insertion: 1 mm per slice
+        trk.update_prior(NeedlePrior(_fk_prior(world).entry_patient, _fk_prior(world).direction_patient,
+                                     world.depth))
+    assert len(errors) >= 4
+    # Estimates lag the insertion by at most the 1-2 mm moved since that frame was acquired.
+    assert max(errors[1:]) < 3.0
+
+
+def test_bad_calls_are_refused() -> None:
+    trk = ThreeSliceTracker(ThresholdSegmenter(), tip_offset=ZERO)
+    with pytest.raises(TrackerError, match="prior"):
+        trk.next_acquisitions()
+    trk.update_prior(NeedlePrior([0, 0, 0], [1, 0, 0], 30.0))
+    T = np.eye(4)
+    with pytest.raises(TrackerError, match="slice group 7"):
+        trk.on_frame(7, np.ones((8, 8)), T, 0.0)
+    with pytest.raises(TrackerError, match="2D"):
+        trk.on_frame(0, np.ones(8), T, 0.0)
+    with pytest.raises(TrackerError, match="acquired_at"):
+        trk.on_frame(0, np.ones((8, 8)), T, float("nan"))
+    with pytest.raises(TrackerError, match="segment"):
+        ThreeSliceTracker(object())  # type: ignore[arg-type]
+    with pytest.raises(TrackerError, match="distinct"):
+        TrackerConfig(entry_group=1, tip_group=1)

@@ -1,0 +1,184 @@
+"""``locate_needle``: the physical entry, tip and axis of the needle from a refined slice's mask.
+
+Steps (docs/tracking.md): mask pixels → patient mm; PCA + centre-line fit → axis; run-length walk → the
+artifact's ends; orientation from the kinematic prior (the tip is the end deeper along the insertion
+direction); the artifact-to-physical offset from the calibrated table (angle to B0, readout relation);
+optionally the out-of-plane coordinate from the cross-section axis line; a confidence per estimate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from tracker_core.geometry import FloatArray, check_affine
+
+from .mask_line import MaskLine, fit_mask_line
+from .needle_types import LocalizationError, NeedleEstimate, NeedlePrior, as_point, as_unit
+from .tip_offset import TipOffsetTable, angle_to_b0_deg, default_tip_offset_table, readout_relation
+
+#: B0 in patient LPS for head-first supine: device +z = patient −z (tracker_core.geometry.T_device_patient).
+B0_PATIENT_HFS: FloatArray = np.array([0.0, 0.0, -1.0])
+
+#: Relative weights of the confidence terms in the weighted geometric mean.
+CONFIDENCE_WEIGHTS: Mapping[str, float] = {
+    "size": 1.0, "linearity": 1.0, "score": 1.0, "prior": 0.5, "cross_sections": 1.0,
+}
+
+#: Scales of the confidence terms (docs/tracking.md, "Confidence").
+SIZE_PIXELS = 15.0
+"""Mask size term: 1 − exp(−n / SIZE_PIXELS)."""
+ASPECT_FULL = 3.0
+"""Linearity term: (aspect − 1) / (ASPECT_FULL − 1), clipped; aspect = √(λ1/λ2)."""
+PRIOR_ANGLE_SIGMA_DEG = 15.0
+CROSS_SECTION_SIGMA_MM = 2.0
+
+
+def _term_gauss(x: float, sigma: float) -> float:
+    return float(np.exp(-0.5 * (x / sigma) ** 2))
+
+
+def _distance_to_line(P: FloatArray, c: FloatArray, a: FloatArray) -> FloatArray:
+    X = np.atleast_2d(P) - c
+    out: FloatArray = np.linalg.norm(X - (X @ a)[:, None] * a[None, :], axis=1)
+    return out
+
+
+def combine_confidence(terms: Mapping[str, float], weights: Mapping[str, float] = CONFIDENCE_WEIGHTS) -> float:
+    """Weighted geometric mean of the terms present (each clipped to [1e-6, 1])."""
+    num = 0.0
+    den = 0.0
+    for k, v in terms.items():
+        w = float(weights.get(k, 1.0))
+        num += w * float(np.log(np.clip(v, 1e-6, 1.0)))
+        den += w
+    return float(np.exp(num / den)) if den > 0 else 0.0
+
+
+def locate_needle(
+    mask: ArrayLike,
+    T_patient_pixel: ArrayLike,
+    *,
+    prior: NeedlePrior | None = None,
+    direction_hint: ArrayLike | None = None,
+    score: float | None = None,
+    tip_offset: TipOffsetTable | None = None,
+    b0_patient: ArrayLike = B0_PATIENT_HFS,
+    cross_section_points: ArrayLike | None = None,
+    through_plane_line: tuple[ArrayLike, ArrayLike] | None = None,
+    through_plane_max_mm: float | None = None,
+    max_gap_mm: float | None = None,
+) -> NeedleEstimate:
+    """Physical entry, tip and axis (patient LPS mm) of the needle in one refined slice's mask.
+
+    ``mask``: bool ``(rows, columns)``, pixel ``(u, v)`` = ``mask[v, u]``. ``T_patient_pixel``: the frame's
+    4×4 pixel ``(u, v, w)`` → patient mm (``SlicePose.T_patient_pixel``; column 1 is the readout).
+
+    Keyword arguments:
+
+    * ``prior``: the robot's FK needle; orients the axis (the tip is the end deeper along the insertion
+      direction) and enters the confidence. ``direction_hint`` orients when there is no prior.
+    * ``score``: the segmentation score of this mask (0..1), a confidence term.
+    * ``tip_offset``: the artifact-to-physical table; default the shipped one; pass
+      ``TipOffsetTable.zero()`` for the uncorrected artifact ends.
+    * ``b0_patient``: B0 direction in patient LPS (default head-first supine, −z).
+    * ``cross_section_points``: ``(N, 3)`` needle centres seen in the cross-sections (patient mm); their
+      distance from the found axis is a confidence term.
+    * ``through_plane_line``: ``(point, direction)`` of the axis from the cross-sections; when given, the
+      out-of-plane coordinate of entry and tip is taken from it (the refined slice alone cannot see where
+      in its 5 mm slab the needle lies). With ``through_plane_max_mm`` (half the slab thickness), a line
+      that passes farther than that from the plane at either end is contradicted by this slice, which sees
+      the needle inside its slab, and is not used.
+    """
+    T = check_affine(T_patient_pixel, "T_patient_pixel")
+    if prior is not None and not isinstance(prior, NeedlePrior):
+        raise LocalizationError(f"prior must be a NeedlePrior, got {type(prior).__name__}")
+    if score is not None and not (np.isfinite(score) and 0.0 <= float(score) <= 1.0):
+        raise LocalizationError(f"score must be in 0..1, got {score}")
+    b0 = as_unit(b0_patient, "b0_patient")
+    orient: FloatArray | None = None
+    if prior is not None:
+        orient = prior.direction_patient
+    elif direction_hint is not None:
+        orient = as_unit(direction_hint, "direction_hint")
+
+    line: MaskLine = fit_mask_line(mask, T, orient=orient, max_gap_mm=max_gap_mm)
+    a = line.axis_patient
+    art_entry, art_tip = line.start_patient, line.end_patient
+
+    table = tip_offset if tip_offset is not None else default_tip_offset_table()
+    read = T[:3, 1] / float(np.linalg.norm(T[:3, 1]))
+    ro = readout_relation(read, a)
+    theta = angle_to_b0_deg(a, b0)
+    off = table.lookup(theta, ro)
+    entry = art_entry + off["entry_offset_mm"] * a
+    tip = art_tip + off["tip_offset_mm"] * a
+    r_perp = read - float(read @ a) * a
+    rn = float(np.linalg.norm(r_perp))
+    if rn > 0.3:  # the readout has a real component across the needle
+        shift = off["lateral_offset_mm"] * (r_perp / rn)
+        entry, tip = entry + shift, tip + shift
+
+    fused = False
+    if through_plane_line is not None:
+        p0 = as_point(through_plane_line[0], "through_plane_line point")
+        d = as_unit(through_plane_line[1], "through_plane_line direction")
+        da = float(d @ a)
+        if abs(da) > 0.5:  # the line runs along the needle; otherwise it cannot say where the needle is
+            n = line.normal_patient
+            out = []
+            for X in (entry, tip):
+                s = float((X - p0) @ a) / da
+                L = p0 + s * d
+                out.append(X + float((L - X) @ n) * n)
+            worst = max(float(np.linalg.norm(out[0] - entry)), float(np.linalg.norm(out[1] - tip)))
+            if through_plane_max_mm is None or worst <= float(through_plane_max_mm):
+                entry, tip = out[0], out[1]
+                fused = True
+    seg = tip - entry
+    if float(np.linalg.norm(seg)) < 1e-6:
+        raise LocalizationError("the located needle has zero length (entry == tip)")
+    axis = seg / float(np.linalg.norm(seg))
+
+    # ---------------------------------------------------------------- confidence
+    terms: dict[str, float] = {}
+    terms["size"] = float(1.0 - np.exp(-line.n_pixels / SIZE_PIXELS))
+    ev = line.eigenvalues_mm2
+    aspect = float(np.sqrt(ev[0] / max(ev[1], 1e-12))) if ev.size > 1 else 1.0
+    terms["linearity"] = float(np.clip((aspect - 1.0) / (ASPECT_FULL - 1.0), 0.0, 1.0))
+    if score is not None:
+        terms["score"] = float(score)
+    if prior is not None:
+        ang = float(np.degrees(np.arccos(np.clip(abs(float(axis @ prior.direction_patient)), 0.0, 1.0))))
+        d_tip = float(_distance_to_line(tip, prior.entry_patient, prior.direction_patient)[0])
+        terms["prior"] = _term_gauss(ang, PRIOR_ANGLE_SIGMA_DEG) * _term_gauss(d_tip, 2.0 * prior.lateral_sigma_mm)
+    if cross_section_points is not None:
+        C = np.asarray(cross_section_points, dtype=np.float64).reshape(-1, 3)
+        if C.shape[0] > 0:
+            if not np.all(np.isfinite(C)):
+                raise LocalizationError("cross_section_points contain NaN or infinite values")
+            dmax = float(_distance_to_line(C, entry, axis).max())
+            terms["cross_sections"] = _term_gauss(dmax, CROSS_SECTION_SIGMA_MM)
+
+    return NeedleEstimate(
+        entry_patient=entry,
+        tip_patient=tip,
+        axis_patient=axis,
+        confidence=combine_confidence(terms),
+        confidence_terms=terms,
+        artifact_entry_patient=art_entry,
+        artifact_tip_patient=art_tip,
+        angle_to_b0_deg=theta,
+        readout=ro,
+        tip_offset_mm=off["tip_offset_mm"],
+        entry_offset_mm=off["entry_offset_mm"],
+        lateral_offset_mm=off["lateral_offset_mm"] if rn > 0.3 else 0.0,
+        n_pixels=line.n_pixels,
+        explained_variance_ratio=line.explained_variance_ratio,
+        width_mm=line.width_mm,
+        orientation_known=orient is not None,
+        score=None if score is None else float(score),
+        through_plane_fused=fused,
+    )

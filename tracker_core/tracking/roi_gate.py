@@ -1,0 +1,81 @@
+"""ROI gating in patient mm: keep only detections near where the kinematic prior says the needle is.
+
+The paper's false-positive filter (its step 4). A cross-section detection must have its centre within the
+margin of the point where the predicted needle crosses that slice; a refined-slice detection must have
+most of its pixels within the margin of the predicted needle segment (extended by the margin at both
+ends, so a deeper-than-predicted tip is kept). Distances are 3D, in the patient frame, so they do not
+depend on the slice's in-plane orientation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tracker_core.geometry import FloatArray
+from tracker_core.localization import mask_points_patient
+
+from .slice_planner import NeedleLine
+
+
+class DetectionLike(Protocol):
+    """What the tracker needs of a segmenter's detection (tracker_core.segmentation.Detection)."""
+
+    @property
+    def mask(self) -> NDArray[np.bool_]: ...
+
+    @property
+    def score(self) -> float: ...
+
+
+def line_plane_intersection(needle: NeedleLine, T_patient_pixel: FloatArray) -> FloatArray | None:
+    """Where the needle's (infinite) line crosses the slice plane; None if it runs within 5° of the plane."""
+    n = np.cross(T_patient_pixel[:3, 0], T_patient_pixel[:3, 1])
+    n = n / float(np.linalg.norm(n))
+    d = needle.direction_patient
+    dn = float(d @ n)
+    if abs(dn) < np.sin(np.radians(5.0)):
+        return None
+    s = float((T_patient_pixel[:3, 3] - needle.entry_patient) @ n) / dn
+    out: FloatArray = needle.point_at(s)
+    return out
+
+
+def distance_to_segment(P: FloatArray, a: FloatArray, b: FloatArray) -> FloatArray:
+    """Distances (mm) of points ``(N, 3)`` from the segment ``a``–``b``."""
+    ab = b - a
+    L2 = float(ab @ ab)
+    t = np.zeros(P.shape[0]) if L2 < 1e-12 else np.clip(((P - a) @ ab) / L2, 0.0, 1.0)
+    out: FloatArray = np.linalg.norm(P - (a + t[:, None] * ab[None, :]), axis=1)
+    return out
+
+
+def gate_cross_section(detections: Sequence[DetectionLike], T_patient_pixel: FloatArray, needle: NeedleLine,
+                       margin_mm: float) -> tuple[DetectionLike, FloatArray] | None:
+    """The best detection whose centre lies within ``margin_mm`` of the predicted crossing, and its centre."""
+    p = line_plane_intersection(needle, T_patient_pixel)
+    for det in detections:
+        if not det.mask.any():
+            continue
+        c = mask_points_patient(det.mask, T_patient_pixel).mean(axis=0)
+        if p is None or float(np.linalg.norm(c - p)) <= margin_mm:
+            return det, c
+    return None
+
+
+def gate_refined(detections: Sequence[DetectionLike], T_patient_pixel: FloatArray, needle: NeedleLine,
+                 margin_mm: float, min_inside_fraction: float = 0.5) -> DetectionLike | None:
+    """The best detection with at least ``min_inside_fraction`` of its pixels near the predicted needle."""
+    a = needle.point_at(-margin_mm)
+    b = needle.point_at(needle.depth_mm + margin_mm)
+    for det in detections:
+        if not det.mask.any():
+            continue
+        P = mask_points_patient(det.mask, T_patient_pixel)
+        inside = float(np.mean(distance_to_segment(P, a, b) <= margin_mm))
+        if inside >= min_inside_fraction:
+            return det
+    return None

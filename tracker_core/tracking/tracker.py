@@ -1,0 +1,456 @@
+"""``ThreeSliceTracker``: the paper's Algorithm 2 as a pure state machine (no threads, no I/O).
+
+The caller (the worker) owns the scanner and the robot; per tracking update it asks
+:meth:`ThreeSliceTracker.next_acquisitions` which slices to acquire (slice group + SlicePose), feeds each
+frame that arrives to :meth:`ThreeSliceTracker.on_frame` with the frame's own ``T_patient_pixel`` and
+time stamp, and gets back an event: the axis from the two cross-sections, a needle estimate from the
+refined slice, or a miss with its reason. It tells the tracker the robot's FK needle with
+:meth:`ThreeSliceTracker.update_prior` whenever the robot moves.
+
+Update paths (docs/tracking.md):
+
+* ``full``: entry cross-section, tip cross-section (→ axis), refined slice (→ entry, tip);
+* ``refined_only``: the refined slice alone, when the last movement was purely along the needle;
+* ``search``: a fixed, small set of neighbouring refined planes, only when the needle was not seen whole.
+
+Pipelining: the plan is always made from the latest knowledge and never waits for processing, and every
+frame is interpreted with the geometry it carries, so the caller may acquire the next slice while this one
+is processed (a frame acquired with a plan one slot old is still used correctly).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from tracker_core.geometry import FloatArray, SlicePose, check_affine
+from tracker_core.localization import (
+    LocalizationError,
+    NeedleEstimate,
+    NeedlePrior,
+    TipOffsetTable,
+    locate_needle,
+)
+
+from .axis_estimate import AxisEstimate, CrossSectionObservation, CrossSectionPurpose, axis_from_cross_sections
+from .movement import Movement, MovementConfig, analyse_movement
+from .roi_gate import DetectionLike, gate_cross_section, gate_refined
+from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner
+
+Purpose = Literal["entry", "tip", "refined", "search"]
+UpdatePath = Literal["full", "refined_only", "search"]
+
+
+class TrackerError(ValueError):
+    """The tracker was used in a way it cannot serve (no prior yet, unknown slice group, bad frame)."""
+
+
+class SegmenterLike(Protocol):
+    """``tracker_core.segmentation.load_segmenter()`` or any object with the same ``segment``."""
+
+    def segment(self, image: NDArray[np.generic], kind: str) -> Sequence[DetectionLike]: ...
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """One slice the tracker wants: set slice group ``group`` to ``pose`` and acquire it."""
+
+    group: int
+    pose: SlicePose
+    purpose: Purpose
+    index: int = 0
+    """For ``search``: which neighbour plane (0-based); 0 otherwise."""
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """The tracker's settings (mm, degrees, seconds)."""
+
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    movement: MovementConfig = field(default_factory=MovementConfig)
+    entry_group: int = 0
+    tip_group: int = 1
+    refined_group: int = 2
+    roi_margin_mm: float = 15.0
+    """Detections farther than this from the predicted needle are dropped (ROI gating)."""
+    roi_min_inside_fraction: float = 0.5
+    whole_fraction: float = 0.6
+    """The refined mask must span this fraction of the predicted needle, else it is "not seen whole"."""
+    min_whole_check_mm: float = 15.0
+    """The wholeness check applies only to needles predicted at least this deep."""
+    full_every: int = 8
+    """Re-estimate the orientation at least every this many updates (0: only when something moved)."""
+    max_pair_age_s: float = 5.0
+    """Two cross-sections further apart in time than this are not paired into an axis."""
+    max_axis_disagreement_deg: float = 30.0
+    """An axis this far from the prediction is refused (a false detection in one cross-section)."""
+    reset_angle_deg: float = 5.0
+    """A prior turned by more than this (robot re-oriented) restarts from the prior."""
+    reset_shift_mm: float = 5.0
+    """A prior entry moved by more than this restarts from the prior."""
+    plane_match_mm: float = 0.5
+    plane_match_deg: float = 0.5
+    b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
+
+    def __post_init__(self) -> None:
+        groups = {self.entry_group, self.tip_group, self.refined_group}
+        if len(groups) != 3 or min(groups) < 0:
+            raise TrackerError(f"slice groups must be three distinct non-negative ints, got "
+                               f"{(self.entry_group, self.tip_group, self.refined_group)}")
+        if not 0 < self.whole_fraction <= 1:
+            raise TrackerError(f"whole_fraction must be in (0, 1], got {self.whole_fraction}")
+        if self.roi_margin_mm <= 0:
+            raise TrackerError(f"roi_margin_mm must be > 0, got {self.roi_margin_mm}")
+
+
+@dataclass(frozen=True)
+class AxisEvent:
+    """The two cross-sections gave a new needle axis."""
+
+    axis: AxisEstimate
+    acquired_at: float
+    kind: Literal["axis"] = "axis"
+
+
+@dataclass(frozen=True)
+class EstimateEvent:
+    """The refined slice gave a needle estimate (physical entry, tip, axis, confidence)."""
+
+    estimate: NeedleEstimate
+    movement: Movement | None
+    """Against the previous estimate (None for the first)."""
+    path: UpdatePath
+    """Which update path produced it."""
+    next_path: UpdatePath
+    """The path the next update will take."""
+    plane: SlicePose
+    """The plane the estimate was seen in (from the frame's geometry)."""
+    acquired_at: float
+    kind: Literal["estimate"] = "estimate"
+
+
+@dataclass(frozen=True)
+class MissEvent:
+    """A frame that gave no usable observation, and why."""
+
+    purpose: Purpose
+    reason: str
+    acquired_at: float
+    consecutive_misses: int
+    partial: NeedleEstimate | None = None
+    """The estimate from a refined slice that saw the needle only in part (not for control)."""
+    kind: Literal["miss"] = "miss"
+
+
+TrackerEvent = AxisEvent | EstimateEvent | MissEvent
+
+
+def _plane_of(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    n = np.cross(T[:3, 0], T[:3, 1])
+    return n / float(np.linalg.norm(n)), T[:3, 3].copy()
+
+
+def _pose_from_T(T: FloatArray, shape: tuple[int, int]) -> SlicePose:
+    """The SlicePose (centre, phase = column axis, read = row axis) a frame's affine describes."""
+    c0, c1 = T[:3, 0], T[:3, 1]
+    p, r = c0 / float(np.linalg.norm(c0)), c1 / float(np.linalg.norm(c1))
+    centre = T[:3, 3] + 0.5 * (shape[1] - 1) * c0 + 0.5 * (shape[0] - 1) * c1
+    return SlicePose(centre, np.cross(p, r), p, r)
+
+
+class ThreeSliceTracker:
+    """Pure three-slice tracker; see the module docstring for the protocol."""
+
+    def __init__(self, segmenter: SegmenterLike, config: TrackerConfig | None = None, *,
+                 tip_offset: TipOffsetTable | None = None, prior: NeedlePrior | None = None) -> None:
+        if not callable(getattr(segmenter, "segment", None)):
+            raise TrackerError("segmenter must have a segment(image, kind) method")
+        self.segmenter = segmenter
+        self.config = config or TrackerConfig()
+        self.planner = SlicePlanner(self.config.planner)
+        self.tip_offset = tip_offset
+        self._b0 = np.asarray(self.config.b0_patient, dtype=np.float64)
+        self._prior: NeedlePrior | None = None
+        self._prior_at_reset: NeedlePrior | None = None
+        self._cross: dict[CrossSectionPurpose, CrossSectionObservation] = {}
+        self._axis: AxisEstimate | None = None
+        self._estimate: NeedleEstimate | None = None
+        self._estimate_at: float = -np.inf
+        self._estimate_prior_depth: float = 0.0
+        self._path: UpdatePath = "full"
+        self._pending: list[tuple[Purpose, int]] = []
+        self._search_poses: list[SlicePose] = []
+        self._search_results: list[tuple[NeedleEstimate, SlicePose]] = []
+        self._updates_since_full = 0
+        self._misses = 0
+        self._start_cycle("full")
+        if prior is not None:
+            self.update_prior(prior)
+
+    # ------------------------------------------------------------------ state
+    @property
+    def prior(self) -> NeedlePrior | None:
+        return self._prior
+
+    @property
+    def estimate(self) -> NeedleEstimate | None:
+        """The latest estimate (None before the first, and after a reset by a re-oriented prior)."""
+        return self._estimate
+
+    @property
+    def axis(self) -> AxisEstimate | None:
+        return self._axis
+
+    @property
+    def path(self) -> UpdatePath:
+        """The update path of the current cycle."""
+        return self._path
+
+    def update_prior(self, prior: NeedlePrior) -> None:
+        """Tell the tracker where the robot's FK puts the needle now (after every robot move).
+
+        An advance along the needle only moves the planned tip slice; a turn or a shift of the entry beyond
+        the reset thresholds (the robot re-oriented, e.g. after a retraction) drops the image estimate and
+        the axis and starts a full update from the new prior.
+        """
+        if not isinstance(prior, NeedlePrior):
+            raise TrackerError(f"prior must be a NeedlePrior, got {type(prior).__name__}")
+        ref = self._prior_at_reset
+        self._prior = prior
+        if ref is None:
+            self._prior_at_reset = prior
+            return
+        ang = float(np.degrees(np.arccos(np.clip(float(prior.direction_patient @ ref.direction_patient), -1, 1))))
+        shift = float(np.linalg.norm(prior.entry_patient - ref.entry_patient))
+        if ang > self.config.reset_angle_deg or shift > self.config.reset_shift_mm:
+            self._prior_at_reset = prior
+            self._cross.clear()
+            self._axis = None
+            self._estimate = None
+            self._estimate_at = -np.inf
+            self._start_cycle("full")
+
+    # ------------------------------------------------------------------ prediction and planning
+    def predicted_needle(self) -> NeedleLine:
+        """Best current guess of the physical needle: the latest estimate advanced by the FK's motion
+        since, with the latest cross-section axis if it is newer; else the prior (patient mm)."""
+        if self._prior is None:
+            raise TrackerError("no kinematic prior yet: call update_prior() first")
+        pr = self._prior
+        est = self._estimate
+        if est is not None:
+            depth = est.length_mm + (pr.depth_mm - self._estimate_prior_depth)
+            entry, d = est.entry_patient, est.axis_patient
+        else:
+            depth, entry, d = pr.depth_mm, pr.entry_patient, pr.direction_patient
+        ax = self._axis
+        if ax is not None and ax.acquired_at > self._estimate_at:
+            d = ax.direction_patient
+            x = entry - ax.entry_centre_patient
+            entry = ax.entry_centre_patient + float(x @ d) * d
+        return NeedleLine(entry, d, max(depth, 0.0))
+
+    def planned_poses(self) -> dict[int, SlicePose]:
+        """The pose each of the three slice groups should have now (for a caller that keeps all set)."""
+        needle = self.predicted_needle()
+        cs = self.planner.plan_cross_sections(needle)
+        c = self.config
+        return {c.entry_group: cs.entry, c.tip_group: cs.tip, c.refined_group: self.planner.plan_refined(needle)}
+
+    def next_acquisitions(self) -> list[Acquisition]:
+        """The slices still needed to complete the current update, in order, planned from the latest
+        knowledge (call again after every frame: poses follow each new observation)."""
+        if not self._pending:
+            return []
+        needle = self.predicted_needle()
+        c = self.config
+        out: list[Acquisition] = []
+        cs = None
+        for purpose, idx in self._pending:
+            if purpose in ("entry", "tip"):
+                cs = cs or self.planner.plan_cross_sections(needle)
+                pose = cs.entry if purpose == "entry" else cs.tip
+                out.append(Acquisition(c.entry_group if purpose == "entry" else c.tip_group, pose, purpose))
+            elif purpose == "refined":
+                out.append(Acquisition(c.refined_group, self.planner.plan_refined(needle), "refined"))
+            else:
+                out.append(Acquisition(c.refined_group, self._search_poses[idx], "search", idx))
+        return out
+
+    # ------------------------------------------------------------------ frames
+    def on_frame(self, group: int, image: ArrayLike, T_patient_pixel: ArrayLike,
+                 acquired_at: float) -> TrackerEvent | None:
+        """Process one acquired frame; returns the event it produced (None: nothing to report)."""
+        if self._prior is None:
+            raise TrackerError("no kinematic prior yet: call update_prior() first")
+        img = np.asarray(image)
+        if img.ndim != 2 or img.size == 0:
+            raise TrackerError(f"frame image must be a non-empty 2D array, got shape {img.shape}")
+        T = check_affine(T_patient_pixel, "T_patient_pixel")
+        t = float(acquired_at)
+        if not np.isfinite(t):
+            raise TrackerError(f"acquired_at must be a finite time stamp, got {acquired_at}")
+        c = self.config
+        if group == c.entry_group:
+            return self._on_cross_section("entry", img, T, t)
+        if group == c.tip_group:
+            return self._on_cross_section("tip", img, T, t)
+        if group == c.refined_group:
+            if self._path == "search":
+                idx = self._match_search(T, img.shape)
+                if idx is None:
+                    return None  # a refined frame still acquired with the plane before the search
+                return self._on_search(idx, img, T, t)
+            return self._on_refined(img, T, t)
+        raise TrackerError(f"frame from slice group {group}: the tracker uses groups "
+                           f"{c.entry_group} (entry), {c.tip_group} (tip), {c.refined_group} (refined)")
+
+    # ------------------------------------------------------------------ internals
+    def _start_cycle(self, path: UpdatePath) -> None:
+        self._path = path
+        if path == "full":
+            self._pending = [("entry", 0), ("tip", 0), ("refined", 0)]
+            self._updates_since_full = 0
+        elif path == "refined_only":
+            self._pending = [("refined", 0)]
+        else:
+            self._pending = [("search", i) for i in range(len(self._search_poses))]
+
+    def _done(self, purpose: Purpose, idx: int = 0) -> None:
+        if (purpose, idx) in self._pending:
+            self._pending.remove((purpose, idx))
+
+    def _miss(self, purpose: Purpose, reason: str, t: float, partial: NeedleEstimate | None = None) -> MissEvent:
+        self._misses += 1
+        return MissEvent(purpose, reason, t, self._misses, partial)
+
+    def _on_cross_section(self, purpose: CrossSectionPurpose, img: NDArray[np.generic], T: FloatArray,
+                          t: float) -> TrackerEvent | None:
+        self._done(purpose)
+        needle = self.predicted_needle()
+        dets = self.segmenter.segment(img, "axial")
+        hit = gate_cross_section(dets, T, needle, self.config.roi_margin_mm)
+        if hit is None:
+            why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
+            return self._miss(purpose, f"{purpose} cross-section: {why}", t)
+        det, centre = hit
+        n, _ = _plane_of(T)
+        self._cross[purpose] = CrossSectionObservation(purpose, centre, n, int(np.count_nonzero(det.mask)),
+                                                       float(det.score), t)
+        e, tp = self._cross.get("entry"), self._cross.get("tip")
+        if e is None or tp is None or abs(e.acquired_at - tp.acquired_at) > self.config.max_pair_age_s:
+            return None
+        try:
+            ax = axis_from_cross_sections(e, tp)
+        except LocalizationError as err:
+            return self._miss(purpose, f"axis: {err}", t)
+        ang = float(np.degrees(np.arccos(np.clip(float(ax.direction_patient @ needle.direction_patient), -1, 1))))
+        if ang > self.config.max_axis_disagreement_deg:
+            return self._miss(purpose, f"axis from the cross-sections is {ang:.1f}° from the predicted needle "
+                                       f"(> {self.config.max_axis_disagreement_deg}°): refused", t)
+        self._axis = ax
+        self._misses = 0
+        return AxisEvent(ax, t)
+
+    def _locate(self, img: NDArray[np.generic], T: FloatArray) -> tuple[NeedleEstimate | None, str]:
+        needle = self.predicted_needle()
+        dets = self.segmenter.segment(img, "refined")
+        det = gate_refined(dets, T, needle, self.config.roi_margin_mm, self.config.roi_min_inside_fraction)
+        if det is None:
+            why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
+            return None, f"refined slice: {why}"
+        orient = NeedlePrior(needle.entry_patient, needle.direction_patient, needle.depth_mm,
+                             self._prior.lateral_sigma_mm if self._prior else 5.0)
+        fresh = [o.centre_patient for o in self._cross.values()]
+        line = None
+        if self._axis is not None:
+            line = (self._axis.entry_centre_patient, self._axis.direction_patient)
+        try:
+            est = locate_needle(det.mask, T, prior=orient, score=float(det.score), tip_offset=self.tip_offset,
+                                b0_patient=self._b0, cross_section_points=np.array(fresh) if fresh else None,
+                                through_plane_line=line,
+                                through_plane_max_mm=0.5 * self.config.planner.thickness_mm)
+        except LocalizationError as err:
+            return None, f"refined slice: {err}"
+        return est, ""
+
+    def _is_whole(self, est: NeedleEstimate) -> tuple[bool, str]:
+        expected = self.predicted_needle().depth_mm
+        c = self.config
+        if expected < c.min_whole_check_mm or est.length_mm >= c.whole_fraction * expected:
+            return True, ""
+        return False, (f"needle seen over {est.length_mm:.1f} mm of the {expected:.1f} mm predicted "
+                       f"(< {c.whole_fraction:.0%})")
+
+    def _on_refined(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
+        self._done("refined")
+        path = self._path
+        est, why = self._locate(img, T)
+        if est is None:
+            self._start_cycle("full")
+            return self._miss("refined", why, t)
+        whole, why = self._is_whole(est)
+        if not whole:
+            plane = _pose_from_T(T, img.shape[:2])
+            try:
+                self._search_poses = self.planner.search_planes(self.predicted_needle(), plane)
+            except PlanningError:
+                self._search_poses = []
+            self._search_results = [(est, plane)]
+            if self._search_poses:
+                self._start_cycle("search")
+                return self._miss("refined", f"{why}: searching {len(self._search_poses)} neighbouring planes",
+                                  t, partial=est)
+            self._start_cycle("full")
+            return self._miss("refined", why, t, partial=est)
+        return self._accept(est, _pose_from_T(T, img.shape[:2]), path, t)
+
+    def _match_search(self, T: FloatArray, shape: tuple[int, ...]) -> int | None:
+        n, _ = _plane_of(T)
+        centre = _pose_from_T(T, (int(shape[0]), int(shape[1]))).position
+        cos_tol = np.cos(np.radians(self.config.plane_match_deg))
+        for i, pose in enumerate(self._search_poses):
+            if ("search", i) not in self._pending:
+                continue
+            if abs(float(n @ pose.normal)) >= cos_tol and abs(float((centre - pose.position) @ pose.normal)) \
+                    <= self.config.plane_match_mm:
+                return i
+        return None
+
+    def _on_search(self, idx: int, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent | None:
+        self._done("search", idx)
+        est, _ = self._locate(img, T)
+        if est is not None:
+            self._search_results.append((est, _pose_from_T(T, img.shape[:2])))
+        if self._pending:
+            return None
+        best, plane = max(self._search_results, key=lambda r: (round(r[0].length_mm, 1), r[0].confidence))
+        n_planes = len(self._search_poses) + 1
+        self._search_poses = []
+        self._search_results = []
+        whole, why = self._is_whole(best)
+        if not whole:
+            self._start_cycle("full")
+            return self._miss("search", f"not seen whole in {n_planes} planes: {why}", t, partial=best)
+        # The best neighbour tells us the needle left the plane: re-estimate the orientation next.
+        return self._accept(best, plane, "search", t, force_full=True)
+
+    def _accept(self, est: NeedleEstimate, plane: SlicePose, path: UpdatePath, t: float,
+                force_full: bool = False) -> EstimateEvent:
+        prev = self._estimate
+        mv = analyse_movement(prev, est, self.config.movement) if prev is not None else None
+        self._estimate = est
+        self._estimate_at = t
+        self._estimate_prior_depth = self._prior.depth_mm if self._prior is not None else 0.0
+        self._misses = 0
+        self._updates_since_full += 1
+        c = self.config
+        need_full = (force_full or self._axis is None or (mv is not None and mv.moved_laterally)
+                     or (c.full_every > 0 and self._updates_since_full >= c.full_every))
+        nxt: UpdatePath = "full" if need_full else "refined_only"
+        self._start_cycle(nxt)
+        return EstimateEvent(est, mv, path, nxt, plane, t)
