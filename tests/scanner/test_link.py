@@ -147,11 +147,14 @@ def test_images_show_the_worlds_real_needle(client: AccessIClient, sim: Simulate
                                 direction_patient=np.array([0.0, 1.0, 0.05]), gauge=14))
     stream.drain()
     with_needle = None
-    for _ in range(12):
+    seen = 0
+    for _ in range(20):
         f = stream.get(5.0)
         if f.slice_group_index == 0:
-            with_needle = f.image
-            break
+            seen += 1
+            if seen == 2:  # the first may have started rendering before the needle moved
+                with_needle = f.image
+                break
     assert with_needle is not None
     # the needle shaft lies in the slice along -y from the tip: its pixels lose signal
     rows = slice(SMALL_MATRIX // 2 - 12, SMALL_MATRIX // 2 - 2)
@@ -194,3 +197,18 @@ def test_tls_is_verified_against_the_configured_certificate(sim: SimulatedScanne
     c = AccessIClient(sim.base_url, ws_url=sim.ws_url, ca_pem=sim.certificate.cert_pem)
     assert c.is_active()
     c.close()
+
+
+def test_client_can_send_get_parameters_as_a_query_string(sim: SimulatedScanner) -> None:
+    c = make_client(sim, get_params_in="query")
+    try:
+        c.register(simulator_licence_path())
+        c.request_control()
+        rt = c.find_template(interactive=True)
+        c.open_template(rt.id)
+        c.set_slice_position_pcs(2, [1.0, 2.0, 3.0])
+        assert np.allclose(c.get_slice_position_pcs(2), [1.0, 2.0, 3.0])  # index travels in the query string
+        assert c.number_of_slice_groups() == 3
+        c.close_template()
+    finally:
+        c.close()

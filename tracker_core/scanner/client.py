@@ -84,7 +84,7 @@ class AccessIClient:
                  timeout_s: float = DEFAULT_TIMEOUT_S, start_stop_timeout_s: float = START_STOP_TIMEOUT_S,
                  client_name: str = "needle-console", connect_retries: int = 3, backoff_initial_s: float = 0.05,
                  T_device_patient_matrix: ArrayLike | None = None, scanner_tz: dt.tzinfo = dt.UTC,
-                 api_version: str = "v2") -> None:
+                 api_version: str = "v2", get_params_in: str = "body") -> None:
         parts = urlsplit(base_url)
         if parts.scheme not in ("https", "http") or not parts.hostname:
             raise ValueError(f"scanner URL {base_url!r} must look like https://HOST:7787")
@@ -102,6 +102,10 @@ class AccessIClient:
             if T_device_patient_matrix is not None else T_device_patient("HFS")
         self.scanner_tz = scanner_tz
         self.api_version = api_version
+        if get_params_in not in ("body", "query"):
+            raise ValueError(f"get_params_in must be 'body' or 'query', got {get_params_in!r}")
+        self.get_params_in = get_params_in
+        """Where GET parameters go: a JSON body (client A's way) or the query string (B's way)."""
         self.session_id: str | None = None
         self.privilege_level: str | None = None
         self.rtt_s: deque[float] = deque(maxlen=1000)
@@ -144,21 +148,34 @@ class AccessIClient:
         body.update(params or {})
         timeout = self.timeout_s if timeout_s is None else timeout_s
         url = self._url(service, call, versioned)
+        query: dict[str, Any] | None = None
+        content: str | None = json.dumps(body) if body or method == "POST" else None
+        if method == "GET" and self.get_params_in == "query" and body:
+            query = {k: (json.dumps(v) if isinstance(v, (dict, list)) else
+                         str(v).lower() if isinstance(v, bool) else v) for k, v in body.items()}
+            content = None
         backoff = self.backoff_initial_s
-        for attempt in range(self.connect_retries + 1):
+        stale_retry = method == "GET"  # a keep-alive connection the server closed: resend an idempotent GET once
+        attempt = 0
+        while True:
             t0 = time.perf_counter()
             try:
-                resp = self._http.request(method, url, content=json.dumps(body) if body or method == "POST" else None,
-                                          timeout=timeout)
+                resp = self._http.request(method, url, content=content, params=query, timeout=timeout)
                 break
             except httpx.ConnectError as exc:
                 if attempt >= self.connect_retries:
                     raise ScannerDisconnected(f"{name}: cannot reach the scanner at {self.base_url} ({exc})") from exc
-                log.warning("%s: connection failed (%s); retry %d in %.2f s", name, exc, attempt + 1, backoff)
+                attempt += 1
+                log.warning("%s: connection failed (%s); retry %d in %.2f s", name, exc, attempt, backoff)
                 time.sleep(backoff)
                 backoff *= 2.0
             except httpx.TimeoutException as exc:
                 raise ScannerTimeout(f"{name}: no reply within {timeout:.1f} s") from exc
+            except (httpx.RemoteProtocolError, httpx.ReadError) as exc:
+                if not stale_retry:
+                    raise ScannerDisconnected(f"{name}: connection to the scanner lost ({exc})") from exc
+                stale_retry = False
+                log.info("%s: connection dropped before the reply (%s); resending once", name, exc)
             except httpx.TransportError as exc:
                 raise ScannerDisconnected(f"{name}: connection to the scanner lost ({exc})") from exc
         rtt = time.perf_counter() - t0

@@ -197,7 +197,7 @@ class SimulatedScanner:
         wsapp = Starlette(routes=[WebSocketRoute("/{path:path}", self._ws)])
         common: dict[str, Any] = {"ssl_certfile": str(self.cert_path), "ssl_keyfile": str(self.key_path),
                                   "log_level": "warning", "access_log": False, "lifespan": "off",
-                                  "timeout_graceful_shutdown": 1}
+                                  "timeout_graceful_shutdown": 1, "timeout_keep_alive": 75}
         http = uvicorn.Server(uvicorn.Config(rest, **common))
         wss = uvicorn.Server(uvicorn.Config(wsapp, ws_ping_interval=None, **common))
         self._servers = [http, wss]
@@ -416,22 +416,19 @@ class SimulatedScanner:
         if self._corrupt and messages:
             mode = self._corrupt.pop(0)
             messages = {f: _corrupt(m, mode) for f, m in messages.items()}
-        sent = False
-        for c in list(self._conns):
-            fmt_c = targets.get(c.session_id)
-            if fmt_c is None:
-                continue
+        conns = [(c, targets[c.session_id]) for c in list(self._conns) if c.session_id in targets]
+        self.records.append(FrameRecord(acq.instance_number, acq.group_index, render_s, acq_end.timestamp(),
+                                        bool(conns)))
+        if len(self.records) > 10000:
+            del self.records[:5000]
+        for c, fmt_c in conns:
             if c.queue.full():
                 with contextlib.suppress(asyncio.QueueEmpty):
                     c.queue.get_nowait()  # a slow client loses its oldest frame, not the newest
             c.queue.put_nowait(messages[fmt_c])
-            sent = True
-        if sent:  # let the sender tasks write this frame before the next slice's rendering competes for the CPU
+        if conns:  # let the sender tasks write this frame before the next slice's rendering competes for the CPU
             for _ in range(3):
                 await asyncio.sleep(0)
-        self.records.append(FrameRecord(acq.instance_number, acq.group_index, render_s, acq_end.timestamp(), sent))
-        if len(self.records) > 10000:
-            del self.records[:5000]
 
     def _world_truth(self) -> dict[str, Any]:
         if self.world is None:
