@@ -84,6 +84,9 @@ class CorrectionPolicy:
     min_confidence: float = 0.5
     #: RMS fit residual (mm) above which the observation does not fit the model: hold.
     max_fit_residual_mm: float = 2.0
+    #: Largest set-point change of any guide joint in one re-plan / re-orientation (steps); the rest
+    #: follows on later updates.
+    max_reorient_steps: int = 40
     #: Prior 1-σ on each offset (steps): keeps unobservable combinations at the believed value.
     prior_sigma_steps: float = 200.0
 
@@ -236,25 +239,29 @@ def plan_correction(
     entry = obs.entry_patient if entry_patient is None else np.asarray(entry_patient, dtype=np.float64).reshape(3)
     T_rp = invert_transform(T_pr)
     base = reref.astype(np.int64)
+    ik = robot.solve(transform_points(T_rp, tgt), entry_robot=transform_points(T_rp, entry))
+    goal = ik.steps.copy()
+    sp = goal.copy()
+    # Bounded re-orientation: guide joints move at most max_reorient_steps from the re-referenced counts.
+    sp[:-1] = np.clip(goal[:-1], base[:-1] - pol.max_reorient_steps, base[:-1] + pol.max_reorient_steps)
+    partial = bool(np.any(sp[:-1] != goal[:-1]))
+    note = ""
+    if not ik.reachable:
+        note += f"; target not reachable exactly ({ik.reason}), nearest pose used"
+    if partial:
+        note += f"; re-orientation bounded to {pol.max_reorient_steps} steps per joint, more on the next update"
+    info = {"ik_target_error_mm": ik.target_error_mm}
     if depth <= pol.replan_max_depth_mm:
-        ik = robot.solve(transform_points(T_rp, tgt), entry_robot=transform_points(T_rp, entry))
-        sp = ik.steps.copy()
         sp[-1] = base[-1]
         why = f"predicted miss {miss:.2f} mm > {pol.tolerance_mm} mm, needle not in tissue ({depth:.1f} mm): re-plan"
-        if not ik.reachable:
-            why += f"; target not reachable exactly ({ik.reason}), nearest pose used"
-        return CorrectionPlan("replan", why, est, reref_steps, limited, miss, ahead, None, [int(v) for v in sp],
-                              {"ik_target_error_mm": ik.target_error_mm})
+        return CorrectionPlan("replan", why + note, est, reref_steps, limited or partial, miss, ahead, None,
+                              [int(v) for v in sp], info)
     retract_steps = round(pol.retract_mm / robot.joints[-1].step)
-    ik = robot.solve(transform_points(T_rp, tgt), entry_robot=transform_points(T_rp, entry))
-    sp = ik.steps.copy()
     sp[-1] = max(int(base[-1]) - retract_steps, int(robot.min_steps[-1]))
     why = (f"predicted miss {miss:.2f} mm > {pol.tolerance_mm} mm at depth {depth:.1f} mm: "
            f"retract {pol.retract_mm} mm and re-orient")
-    if not ik.reachable:
-        why += f"; target not reachable exactly ({ik.reason}), nearest pose used"
-    return CorrectionPlan("retract", why, est, reref_steps, limited, miss, ahead, -pol.retract_mm,
-                          [int(v) for v in sp], {"ik_target_error_mm": ik.target_error_mm})
+    return CorrectionPlan("retract", why + note, est, reref_steps, limited or partial, miss, ahead,
+                          -pol.retract_mm, [int(v) for v in sp], info)
 
 
 def apply_correction(client: RobotClient, plan: CorrectionPlan, *, idle_timeout_s: float = 30.0) -> list[Status]:

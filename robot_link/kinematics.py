@@ -258,8 +258,8 @@ class SerialNeedleRobot:
         tip = o + q[-1] * n
         parts = [tip - target, DIRECTION_LEVER_MM * (n - n_d)]
         if entry is not None:
-            v = entry - o
-            parts.append(v - (v @ n) * n)  # the needle line passes through the entry point
+            # The guide tip sits standoff_mm before the entry point, on the needle line.
+            parts.append(o - (entry - self.config.standoff_mm * n_d))
         parts.append(reg * (x_steps - x_ref))
         return np.concatenate(parts)
 
@@ -327,7 +327,19 @@ class SerialNeedleRobot:
         if not exact_ok:
             reasons.append(f"no joint values put the needle on this target (residual {np.max(np.abs(resid)):.2f} mm)")
         reachable = not viol and exact_ok
-        x_cmd = x_exact if reachable else self._refine(x_exact, t, n_d, e, bounded=True)
+        extra: dict[str, float] = {}
+        # Nearest reachable pose; without an entry point hardly any pull back to the first guess, so the
+        # guide is free to slide along the needle line.
+        x_cmd = x_exact if reachable else self._refine(x_exact, t, n_d, e, bounded=True,
+                                                       reg=1e-3 if e is not None else 1e-7)
+        if not reachable and e is None:
+            # Without an entry point the guide may sit anywhere on the needle line: if another place
+            # on it is within every limit, the target is reachable after all.
+            r = self._residuals(x_cmd, t, n_d, e, x_cmd, 0.0)
+            if float(np.max(np.abs(r))) < 1e-4 and not self.limit_violations(x_cmd * self._step, tol=1e-6):
+                reachable, viol, reasons = True, [], []
+                x_exact, q_exact = x_cmd, x_cmd * self._step
+                extra["guide_moved_along_needle"] = 1.0
         steps = np.clip(np.rint(x_cmd), self.min_steps, self.max_steps).astype(np.int64)
         q_cmd = steps * self._step
         tip_cmd = self.needle_tip(q_cmd)
@@ -345,6 +357,7 @@ class SerialNeedleRobot:
             direction_error_deg=float(np.rad2deg(np.arccos(np.clip(n_cmd @ n_d, -1.0, 1.0)))),
             target_robot=t,
             direction_robot=n_d,
+            extra=extra,
         )
 
 

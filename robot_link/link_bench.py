@@ -67,7 +67,7 @@ def _link(n_cmd: int, stream_s: float) -> dict[str, Any]:
 
 
 def _correction(n: int, rng: np.random.Generator) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    trials = []
+    trials: list[dict[str, Any]] = []
     with SimController(SimControllerConfig(port=0, step_rate_loaded_hz=4000.0, step_rate_unloaded_hz=4000.0)) as ctl, \
             RobotClient(port=ctl.port) as c:
         c.set_state("MANUAL")
@@ -95,8 +95,8 @@ def _correction(n: int, rng: np.random.Generator) -> tuple[dict[str, Any], list[
             plan_ms = 1e3 * (time.perf_counter() - t0)
             apply_correction(c, plan)
             tr2 = c.sim_truth()
-            after = int(np.max(np.abs(np.subtract(tr2.q_believed, tr2.q_real))))
-            trials.append({"trial": k, "max_error_steps_before": before, "max_error_steps_after": after,
+            err_after = int(np.max(np.abs(np.subtract(tr2.q_believed, tr2.q_real))))
+            trials.append({"trial": k, "max_error_steps_before": before, "max_error_steps_after": err_after,
                            "plan_ms": plan_ms, "decision": plan.decision})
     after = [t["max_error_steps_after"] for t in trials]
     return ({"correction_within_1_step_fraction": float(np.mean([a <= 1 for a in after])),

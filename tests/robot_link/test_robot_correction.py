@@ -142,6 +142,18 @@ def test_decisions_continue_replan_retract(controller: SimController) -> None:
     assert plan.decision == "continue" and plan.reref_steps is None and plan.miss_mm < 0.5
 
 
+def test_reorientation_is_bounded_per_update(controller: SimController) -> None:
+    T_pr = controller.T_patient_robot_true
+    on_path = transform_points(T_pr, ROBOT.needle_tip_steps([20, 0, 8, 10, -6, 240]))
+    q_real = [20, 0, 8, 4, -6, 80]
+    tr = _truth_at(controller, q_real, [20, 0, 8, 10, -6, 80])
+    pol = CorrectionPolicy(max_reorient_steps=2)
+    plan = plan_correction(ROBOT, T_pr, tr.q_believed, observe(tr), on_path, policy=pol, suspect_joints=["yaw"])
+    assert plan.decision == "retract" and plan.limited and "bounded" in plan.reason
+    assert plan.joints_setpoint is not None
+    assert np.max(np.abs(np.subtract(plan.joints_setpoint[:-1], q_real[:-1]))) <= 2
+
+
 def test_stale_low_confidence_or_inexplicable_observations_are_not_acted_on(controller: SimController) -> None:
     tr = _truth_at(controller, [20, 0, 8, 4, -6, 80], [20, 0, 8, 10, -6, 80])
     tgt = tr.tip_patient_mm

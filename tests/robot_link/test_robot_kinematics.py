@@ -125,6 +125,19 @@ def test_ik_with_direction_reaches_the_target_along_that_direction(q_t: tuple[fl
     assert not ROBOT.limit_violations(q2, tol=1e-6)
 
 
+def test_direction_only_target_uses_the_needle_line_redundancy_to_stay_within_limits() -> None:
+    # The least-travel guide position needs height_y = 34 mm (> 30); sliding the guide along the needle
+    # line (and inserting less) reaches the same target along the same direction within every limit.
+    th = np.deg2rad(28.0)
+    q = np.array([0.0, 34.0 * np.tan(th), 34.0, 0.0, 28.0, 50.0])
+    _, n, tip = ROBOT.needle_pose(q)
+    res = ROBOT.solve(tip, direction_robot=n)
+    assert res.reachable and res.extra.get("guide_moved_along_needle") == 1.0
+    assert not ROBOT.limit_violations(res.q_exact, tol=1e-6)
+    np.testing.assert_allclose(ROBOT.needle_tip(res.q_exact), tip, atol=1e-4)
+    assert np.all(np.abs(res.rounding_steps) <= 0.5 + 1e-9) and res.target_error_mm < 0.5
+
+
 def test_ik_without_entry_or_direction_points_from_the_home_guide_tip() -> None:
     target = np.array([8.0, -5.0, 110.0])
     res = ROBOT.solve(target)
