@@ -19,7 +19,6 @@ Everything here is in patient LPS mm; ``b0_dir`` is the unit B0 direction in the
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -43,53 +42,69 @@ def _vec3(v: ArrayLike, name: str) -> FloatArray:
     return a
 
 
-@dataclass(frozen=True, eq=False)
 class Needle:
     """A straight titanium needle in patient LPS mm.
 
     ``direction_patient`` is the unit vector from the hub toward the tip (normalised here); the shaft runs
     from ``tip − length_mm·direction`` (the hub end) to ``tip``. ``gauge`` picks the outer diameter
-    (:func:`needle_gauge_diameter_mm`) unless ``diameter_mm`` is given.
+    (:func:`needle_gauge_diameter_mm`) unless ``diameter_mm`` is given. ``delta_chi`` is the volume
+    susceptibility relative to tissue (titanium by default). Immutable after construction.
     """
+
+    __slots__ = ("delta_chi", "diameter_mm", "direction_patient", "gauge", "length_mm", "radius_mm", "tip_patient")
 
     tip_patient: FloatArray
     direction_patient: FloatArray
-    length_mm: float = 150.0
-    gauge: int = 14
-    diameter_mm: float | None = None
-    delta_chi: float = DELTA_CHI_TITANIUM
-    radius_mm: float = field(init=False)
+    length_mm: float
+    gauge: int
+    diameter_mm: float
+    delta_chi: float
+    radius_mm: float
 
-    def __post_init__(self) -> None:
-        tip = _vec3(self.tip_patient, "tip_patient")
-        d = _vec3(self.direction_patient, "direction_patient")
+    def __init__(self, tip_patient: ArrayLike, direction_patient: ArrayLike, length_mm: float = 150.0,
+                 gauge: int = 14, diameter_mm: float | None = None,
+                 delta_chi: float = DELTA_CHI_TITANIUM) -> None:
+        tip = _vec3(tip_patient, "tip_patient")
+        d = _vec3(direction_patient, "direction_patient")
         n = float(np.linalg.norm(d))
         if n < 1e-9:
             raise NeedleError("Needle.direction_patient has zero length")
-        if not (math.isfinite(self.length_mm) and self.length_mm > 0):
-            raise NeedleError(f"Needle.length_mm must be > 0, got {self.length_mm}")
-        if self.diameter_mm is None:
+        if not (isinstance(length_mm, int | float) and math.isfinite(length_mm) and length_mm > 0):
+            raise NeedleError(f"Needle.length_mm must be > 0, got {length_mm!r}")
+        if diameter_mm is None:
             try:
-                dia = needle_gauge_diameter_mm(self.gauge)
+                dia = needle_gauge_diameter_mm(gauge)
             except ValueError as exc:
                 raise NeedleError(f"Needle.gauge: {exc}") from None
         else:
-            dia = float(self.diameter_mm)
+            dia = float(diameter_mm)
             if not (math.isfinite(dia) and 0 < dia < 20):
-                raise NeedleError(f"Needle.diameter_mm must be in (0, 20) mm, got {self.diameter_mm}")
-        if not (math.isfinite(self.delta_chi) and abs(self.delta_chi) < 1e-2):
-            raise NeedleError(f"Needle.delta_chi must be a small susceptibility difference, got {self.delta_chi}")
-        object.__setattr__(self, "tip_patient", tip)
-        object.__setattr__(self, "direction_patient", d / n)
-        object.__setattr__(self, "diameter_mm", dia)
-        object.__setattr__(self, "radius_mm", 0.5 * dia)
+                raise NeedleError(f"Needle.diameter_mm must be in (0, 20) mm, got {diameter_mm!r}")
+        if not (math.isfinite(delta_chi) and abs(delta_chi) < 1e-2):
+            raise NeedleError(f"Needle.delta_chi must be a small susceptibility difference, got {delta_chi!r}")
+        tip.setflags(write=False)
+        dn = d / n
+        dn.setflags(write=False)
+        for name, value in (("tip_patient", tip), ("direction_patient", dn), ("length_mm", float(length_mm)),
+                            ("gauge", int(gauge)), ("diameter_mm", dia), ("delta_chi", float(delta_chi)),
+                            ("radius_mm", 0.5 * dia)):
+            object.__setattr__(self, name, value)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError(f"Needle is immutable (tried to set {name})")
+
+    def __repr__(self) -> str:
+        t = ", ".join(f"{x:.2f}" for x in self.tip_patient)
+        d = ", ".join(f"{x:.3f}" for x in self.direction_patient)
+        return (f"Needle(tip_patient=({t}) mm, direction_patient=({d}), length_mm={self.length_mm:g}, "
+                f"gauge={self.gauge}, diameter_mm={self.diameter_mm:.2f})")
 
     @classmethod
     def from_entry(cls, entry_patient: ArrayLike, tip_patient: ArrayLike, **kwargs: object) -> Needle:
         """A needle whose axis passes through ``entry_patient`` and ends at ``tip_patient``."""
         e = _vec3(entry_patient, "entry_patient")
         t = _vec3(tip_patient, "tip_patient")
-        return cls(tip_patient=t, direction_patient=t - e, **kwargs)  # type: ignore[arg-type]
+        return cls(t, t - e, **kwargs)  # type: ignore[arg-type]
 
     @property
     def hub_patient(self) -> FloatArray:

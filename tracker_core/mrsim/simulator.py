@@ -692,7 +692,7 @@ class MRSimulator:
         return NeedleTruth(entry_patient=e, tip_patient=needle.tip_patient.copy(),
                            axis_patient=needle.direction_patient.copy(), entry_pixel=ep[:2].copy(),
                            tip_pixel=tp[:2].copy(), entry_offplane_mm=float(ep[2]), tip_offplane_mm=float(tp[2]),
-                           inserted=inserted, gauge=int(needle.gauge), diameter_mm=float(needle.diameter_mm or 0.0),
+                           inserted=inserted, gauge=int(needle.gauge), diameter_mm=needle.diameter_mm,
                            angle_to_b0_deg=needle.angle_to_deg(self.b0_dir_patient))
 
 
