@@ -275,7 +275,16 @@ class RobotClient:
         return self._command("CMD", string_message, state)[0]
 
     def emergency(self) -> Status:
-        """``CMD_<id> EMERGENCY``: always sendable, never queued behind another command."""
+        """``CMD_<id> EMERGENCY``: always sendable, never queued behind another command.
+
+        Sent even while the watchdog says the link is silent; if the connection is closed, one
+        reconnection is tried first.
+        """
+        with self._lock:
+            closed = self._sock is None
+        if closed:
+            self.close()
+            self.connect()
         return self._command("CMD", string_message, "EMERGENCY", emergency=True)[0]
 
     def send_registration(self, T_robot_patient: ArrayLike) -> Status:

@@ -198,6 +198,10 @@ def test_closed_link_is_reported(client: RobotClient, controller: SimController)
     assert closed.wait(3.0)
     with pytest.raises(RobotDisconnected):
         client.set_state("MANUAL")
+    time.sleep(0.3)  # the controller listens again
+    # EMERGENCY reconnects by itself; afterwards the client works as before.
+    assert client.emergency().state == "EMERGENCY"
+    assert client.set_state("START_UP").ok and client.link_ok
 
 
 def test_second_client_may_only_listen(client: RobotClient, controller: SimController) -> None:
