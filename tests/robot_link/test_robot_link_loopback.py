@@ -156,6 +156,11 @@ def test_emergency_stops_motion_at_once_even_while_another_command_waits() -> No
         c.set_state("MANUAL")
         c.move_joints([200, 0, 0, 0, 0, 0])  # 10 s at 20 Hz
         c.wait_for_joint_state(lambda js: js.q[0] >= 2, 3.0)
+        # While moving: new set-points, insertion, re-referencing and state changes are refused as busy.
+        assert refused(c.move_joints, [0] * 6).reason == "busy"
+        assert refused(c.insert, 1.0).reason == "busy"
+        assert refused(c.rereference, [0] * 6).reason == "busy"
+        assert refused(c.set_state, "CALIBRATION").reason == "busy"
         results: list[object] = []
         # A command in flight on another thread must not delay EMERGENCY.
         t = threading.Thread(target=lambda: results.append(c.sim_truth()))
