@@ -169,12 +169,15 @@ class ScannerState:
         self.last_truth: dict[int, dict[str, Any]] = {}
         self.truth_provider: Callable[[], dict[str, Any]] | None = None
         self.changes = 0  # bumped on every state change the loop cares about
+        self._dispatch: dict[tuple[str, str], Callable[[dict[str, Any]], dict[str, Any]]] | None = None
 
     # ------------------------------------------------------------------------------- dispatch
     def handle(self, service: str, call: str, params: dict[str, Any]) -> dict[str, Any]:
         """One REST call → reply envelope. ``service`` like ``parameter/standard``; case-insensitive."""
         s, c = service.strip("/").lower(), call.lower()
-        fn = self._table().get((s, c))
+        if self._dispatch is None:
+            self._dispatch = self._table()
+        fn = self._dispatch.get((s, c))
         with self.lock:
             try:
                 if fn is None:
