@@ -1,0 +1,145 @@
+"""Orthogonal planes (axial, coronal, sagittal) of a pre-op volume, in display orientation.
+
+A :class:`PlaneImage` is a 2D image with its ``T_patient_pixel`` (pixel ``(u, v, w)`` → patient LPS mm;
+column 2 is the unit normal so ``w`` is mm off the plane). Images are flipped/transposed into the
+radiological display convention so the same pixels can be drawn in the side panel and, at their true pose,
+in the 3D scene:
+
+* axial: columns toward patient left (+x), rows toward posterior (+y) — anterior at the top,
+  the patient's right on the viewer's left;
+* coronal: columns toward +x, rows toward the feet (−z) — head at the top;
+* sagittal: columns toward posterior (+y), rows toward the feet — anterior on the left, head at the top.
+
+No viser here (pure numpy), so the maths is unit-tested without a browser.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from tracker_core.geometry import FloatArray, invert_affine, transform_points
+from tracker_core.volume import Volume
+
+PlaneName = Literal["axial", "coronal", "sagittal"]
+PLANES: tuple[PlaneName, ...] = ("axial", "coronal", "sagittal")
+
+#: Patient axis normal to each plane (0 = x L/R, 1 = y A/P, 2 = z H/F).
+_NORMAL_AXIS: dict[PlaneName, int] = {"axial": 2, "coronal": 1, "sagittal": 0}
+#: Preferred (column direction, row direction) in patient LPS for display.
+_DISPLAY_DIRS: dict[PlaneName, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    "axial": ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+    "coronal": ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0)),
+    "sagittal": ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0)),
+}
+
+
+@dataclass(frozen=True, eq=False)
+class PlaneImage:
+    """A 2D image ``[row, column]`` and its geometry."""
+
+    image: np.ndarray
+    """Pixel values ``[v, u]`` (rows, columns), the volume's dtype."""
+    T_patient_pixel: FloatArray
+    """Pixel ``(u, v, w, 1)`` → patient LPS mm; columns 0/1 carry the column/row spacing, column 2 the unit normal."""
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (int(self.image.shape[0]), int(self.image.shape[1]))
+
+    @property
+    def spacing(self) -> tuple[float, float]:
+        """``(row_spacing, column_spacing)`` in mm (DICOM PixelSpacing order)."""
+        return (float(np.linalg.norm(self.T_patient_pixel[:3, 1])), float(np.linalg.norm(self.T_patient_pixel[:3, 0])))
+
+    def pixel_of(self, p_patient: np.ndarray) -> FloatArray:
+        """``(u, v, w)`` of patient points (``w`` = signed distance from the plane in mm)."""
+        return transform_points(invert_affine(self.T_patient_pixel), p_patient)
+
+
+def voxel_axis_for(volume: Volume, plane: PlaneName) -> int:
+    """The voxel axis (0 = i, 1 = j, 2 = k) most aligned with the plane's patient normal axis."""
+    D = volume.directions
+    return int(np.argmax(np.abs(D[_NORMAL_AXIS[plane], :])))
+
+
+def n_slices(volume: Volume, plane: PlaneName) -> int:
+    return int(volume.shape_ijk[voxel_axis_for(volume, plane)])
+
+
+def slice_index_of(volume: Volume, plane: PlaneName, p_patient: np.ndarray) -> int:
+    """Index (along :func:`voxel_axis_for`) of the slice through ``p_patient``, clipped to the volume."""
+    ijk = transform_points(invert_affine(volume.T_patient_voxel), np.asarray(p_patient, dtype=np.float64))
+    a = voxel_axis_for(volume, plane)
+    return int(np.clip(round(float(ijk[a])), 0, volume.shape_ijk[a] - 1))
+
+
+def extract_plane(volume: Volume, plane: PlaneName, index: int) -> PlaneImage:
+    """The voxel plane ``index`` along :func:`voxel_axis_for` in display orientation."""
+    a = voxel_axis_for(volume, plane)
+    n = volume.shape_ijk[a]
+    if not 0 <= index < n:
+        raise IndexError(f"{plane} slice index {index} outside 0..{n - 1}")
+    T = volume.T_patient_voxel
+    # array is [k, j, i]; voxel axis a (i=0, j=1, k=2) is array axis 2 - a.
+    img = np.take(volume.array, index, axis=2 - a)
+    in_plane = [x for x in (0, 1, 2) if x != a]  # voxel axes of the remaining array axes, in array order reversed
+    # After np.take the remaining array axes are, in order, the voxel axes in decreasing index: rows = larger.
+    row_axis, col_axis = max(in_plane), min(in_plane)
+    origin = T[:3, :3] @ np.eye(3)[a] * index + T[:3, 3]
+    col_vec = T[:3, col_axis].copy()
+    row_vec = T[:3, row_axis].copy()
+    pref_c, pref_r = (np.asarray(v) for v in _DISPLAY_DIRS[plane])
+    cu, ru = col_vec / np.linalg.norm(col_vec), row_vec / np.linalg.norm(row_vec)
+    if abs(float(cu @ pref_r)) > abs(float(cu @ pref_c)):  # columns run along the preferred row direction
+        img = img.T
+        col_vec, row_vec = row_vec, col_vec
+        cu, ru = ru, cu
+    if float(cu @ pref_c) < 0:
+        img = img[:, ::-1]
+        origin = origin + (img.shape[1] - 1) * col_vec
+        col_vec = -col_vec
+    if float(ru @ pref_r) < 0:
+        img = img[::-1, :]
+        origin = origin + (img.shape[0] - 1) * row_vec
+        row_vec = -row_vec
+    normal = np.cross(col_vec, row_vec)
+    normal /= np.linalg.norm(normal)
+    Tp = np.eye(4)
+    Tp[:3, 0], Tp[:3, 1], Tp[:3, 2], Tp[:3, 3] = col_vec, row_vec, normal, origin
+    return PlaneImage(np.ascontiguousarray(img), Tp)
+
+
+def crop_to_tissue(volume: Volume, margin_mm: float = 12.0) -> Volume:
+    """The volume cropped to the bounding box of everything brighter than the background (tissue and
+    fiducials) plus ``margin_mm``: the display planes then show the breast, not the air around it."""
+    a = np.asarray(volume.array)
+    w, lv = intensity_window(a)
+    lo = lv - 0.5 * w
+    mask = a > lo + 0.15 * w
+    if not mask.any():
+        return volume
+    idx = [np.flatnonzero(mask.any(axis=tuple(x for x in range(3) if x != ax))) for ax in range(3)]  # k, j, i
+    m = np.ceil(margin_mm / volume.spacing[::-1]).astype(int)  # margin in voxels along k, j, i
+    lo_kji = [max(int(ix[0]) - int(mm), 0) for ix, mm in zip(idx, m, strict=True)]
+    hi_kji = [min(int(ix[-1]) + int(mm) + 1, n) for ix, mm, n in zip(idx, m, a.shape, strict=True)]
+    T = volume.T_patient_voxel.copy()
+    T[:3, 3] = T[:3, :3] @ np.array([lo_kji[2], lo_kji[1], lo_kji[0]], dtype=np.float64) + T[:3, 3]
+    sub = a[lo_kji[0]:hi_kji[0], lo_kji[1]:hi_kji[1], lo_kji[2]:hi_kji[2]]
+    return Volume(sub, T)
+
+
+def intensity_window(volume_or_image: np.ndarray) -> tuple[float, float]:
+    """A starting ``(window, level)`` in image units: from the 1st percentile of all voxels (background) to
+    the 99th percentile of the tissue (voxels above 10 % of the 99.5th percentile), so that a field of view
+    that is mostly air still shows the tissue with contrast."""
+    a = np.asarray(volume_or_image, dtype=np.float64)
+    sample = a.reshape(-1)[:: max(1, a.size // 200_000)]
+    lo, top = (float(x) for x in np.percentile(sample, [1.0, 99.5]))
+    tissue = sample[sample > lo + 0.1 * (top - lo)]
+    hi = float(np.percentile(tissue, 99.0)) if tissue.size else top
+    if hi <= lo:
+        hi = lo + 1.0
+    return (hi - lo, 0.5 * (hi + lo))

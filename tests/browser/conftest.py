@@ -1,0 +1,62 @@
+"""Playwright + Debian chromium fixtures for the console's browser tests (``-m browser``).
+
+Chromium: ``/usr/bin/chromium`` (``NEEDLE_CHROMIUM`` overrides), software WebGL through SwiftShader.
+Screenshots go to ``$NEEDLE_ARTIFACTS/browser`` (default ``<repo>/artifacts/browser``, gitignored).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
+
+
+def chromium_path() -> str | None:
+    p = os.environ.get("NEEDLE_CHROMIUM", "/usr/bin/chromium")
+    return p if (os.path.exists(p) or shutil.which(p)) else None
+
+
+@pytest.fixture(scope="session")
+def artifacts() -> Path:
+    root = Path(os.environ.get("NEEDLE_ARTIFACTS", Path(__file__).resolve().parents[2] / "artifacts"))
+    out = root / "browser"
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    exe = chromium_path()
+    if exe is None:
+        pytest.skip("chromium not found (install Debian's chromium or set NEEDLE_CHROMIUM)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def open_console(browser: Any, url: str, width: int = 1600, height: int = 1000) -> Any:
+    """A page on the console, connected (viser's "Connecting..." gone) and showing the state badge."""
+    page = browser.new_page(viewport={"width": width, "height": height})
+    page.goto(url)
+    page.wait_for_function("() => !document.body.innerText.includes('Connecting')", timeout=60_000)
+    page.locator("#worker-state").wait_for(timeout=60_000)
+    # SwiftShader makes viser warn about software WebGL; close that toast so it does not cover the view.
+    page.wait_for_timeout(800)
+    for b in page.locator(".mantine-Notification-closeButton").all():
+        try:
+            b.click(timeout=1000)
+        except Exception:
+            pass
+    return page
