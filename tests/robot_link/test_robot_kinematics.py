@@ -48,7 +48,7 @@ def _write(tmp_path: Path, text: str) -> Path:
          "step = 0.3\nunit = \"mm\"\ncylinders = 2\nloaded = false\n\n[[joints]]\nname = \"craniocaudal_z\"",
          "joints[0].min"),
         ('unit = "deg"', 'unit = "mm"', "joints[3].unit"),
-        ("[17.0, 35.0, -2.0]", "[30.0, 15.0, -15.0]", "fiducials.positions_mm"),
+        ("[17.0, 35.0, 18.0]", "[30.0, 15.0, 5.0]", "fiducials.positions_mm"),
         ("standoff_mm = 3.0", "", "guide.standoff_mm"),
     ],
 )
