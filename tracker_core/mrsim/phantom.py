@@ -84,17 +84,46 @@ class Lesion:
         return np.asarray(inside.reshape(shape))
 
 
+def _unit_std(x: np.ndarray) -> np.ndarray:
+    return np.asarray(x / max(float(x.std()), 1e-9), dtype=np.float32)
+
+
 @functools.lru_cache(maxsize=8)
-def _texture(seed: int, shape_kji: tuple[int, int, int]) -> np.ndarray:
-    """Zero-mean, unit-variance smooth random field (two scales) for the fibroglandular pattern."""
+def _gland_grid(seed: int, shape_kji: tuple[int, int, int], origin: tuple[float, float, float],
+                centre: tuple[float, float, float], semi_axes: tuple[float, float, float],
+                base_y: float) -> np.ndarray:
+    """Fibroglandular volume fraction on the texture grid (read-only float32 ``[k, j, i]``).
+
+    Gland: a seeded random field, smoothed more along y (the chest-wall-to-nipple axis, along which ducts
+    and lobes run), denser centrally and behind the nipple, absent in a subcutaneous and a retro-mammary
+    fat layer. Septa: thin fibrous sheets through the fat (Cooper's ligaments), the zero set of a
+    band-passed field, which bSSFP shows as a dark web in bright fat.
+    """
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7E47]))
+    h = TEXTURE_SPACING_MM
     noise = rng.standard_normal(shape_kji).astype(np.float32)
-    coarse = ndimage.gaussian_filter(noise, sigma=7.0 / TEXTURE_SPACING_MM, mode="reflect")
-    fine = ndimage.gaussian_filter(noise, sigma=1.6 / TEXTURE_SPACING_MM, mode="reflect")
-    field = coarse / max(float(coarse.std()), 1e-9) + 0.45 * fine / max(float(fine.std()), 1e-9)
-    field /= max(float(field.std()), 1e-9)
-    field.setflags(write=False)
-    return field
+    coarse = _unit_std(ndimage.gaussian_filter(noise, sigma=(5.0 / h, 10.0 / h, 5.0 / h), mode="reflect"))
+    fine = _unit_std(ndimage.gaussian_filter(noise, sigma=(1.2 / h, 2.4 / h, 1.2 / h), mode="reflect"))
+    noise2 = rng.standard_normal(shape_kji).astype(np.float32)
+    band = _unit_std(ndimage.gaussian_filter(noise2, sigma=2.5 / h, mode="reflect")
+                     - ndimage.gaussian_filter(noise2, sigma=4.5 / h, mode="reflect"))
+    del noise, noise2
+    nk, nj, ni = shape_kji
+    x = (origin[0] + h * np.arange(ni, dtype=np.float32) - centre[0]) / semi_axes[0]
+    y = (origin[1] + h * np.arange(nj, dtype=np.float32) - centre[1]) / semi_axes[1]
+    z = (origin[2] + h * np.arange(nk, dtype=np.float32) - centre[2]) / semi_axes[2]
+    Z, Y, X = np.meshgrid(z, y, x, indexing="ij")
+    F = X * X + Y * Y + Z * Z - 1.0
+    g = 2.0 * np.sqrt((X / semi_axes[0]) ** 2 + (Y / semi_axes[1]) ** 2 + (Z / semi_axes[2]) ** 2)
+    depth = np.maximum(-F / np.maximum(g, 1e-6), 0.0)
+    behind = np.maximum(base_y - (origin[1] + h * np.arange(nj, dtype=np.float32)), 0.0)[None, :, None]
+    central = 1.0 - 2.4 * (X * X + Z * Z) + 0.4 * np.minimum(-Y, 1.0)
+    logit = 1.6 * coarse + 0.55 * fine + central - 4.0 * np.exp(-depth / 8.0) - 3.0 * np.exp(-behind / 7.0)
+    fg = 1.0 / (1.0 + np.exp(-3.0 * logit))
+    septa = np.exp(-((band / 0.09) ** 2)) * np.exp(-(np.maximum(depth - 2.0, 0.0) / 40.0))
+    out = np.maximum(fg, 0.85 * septa).astype(np.float32)
+    out.setflags(write=False)
+    return out
 
 
 def _trilinear(grid: np.ndarray, idx_ijk: np.ndarray) -> np.ndarray:
@@ -154,7 +183,10 @@ class Phantom:
         hi = self.breast_center_patient + np.array([ax[0], 4.0, ax[2]]) + 4.0
         n_ijk = np.ceil((hi - lo) / TEXTURE_SPACING_MM).astype(int) + 1
         self._tex_origin = lo
-        self._tex = _texture(self.seed, (int(n_ijk[2]), int(n_ijk[1]), int(n_ijk[0])))
+        self._tex = _gland_grid(self.seed, (int(n_ijk[2]), int(n_ijk[1]), int(n_ijk[0])),
+                                (float(lo[0]), float(lo[1]), float(lo[2])),
+                                tuple(float(v) for v in self.breast_center_patient),  # type: ignore[arg-type]
+                                (float(ax[0]), float(ax[1]), float(ax[2])), self.base_y_mm)
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -204,18 +236,9 @@ class Phantom:
         anterior = P[:, 1] <= self.base_y_mm
         return (F <= 0) & anterior, depth
 
-    def _fg_density(self, P: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Fibroglandular volume fraction in [0, 1] (the rest of the breast is fat)."""
-        g = _trilinear(self._tex, (P - self._tex_origin) * (1.0 / TEXTURE_SPACING_MM))
-        c = self.breast_center_patient
-        s = self.semi_axes_mm
-        X = (P[:, 0] - c[0]) / s[0]
-        Z = (P[:, 2] - c[2]) / s[2]
-        # more gland centrally and behind the nipple, a fat layer under the skin and at the chest wall
-        central = 1.2 - 2.2 * (X * X + Z * Z)
-        logit = 1.9 * g + central - 3.5 * np.exp(-np.maximum(depth, 0.0) / 7.0)
-        logit -= 2.5 * np.exp(-np.maximum(self.base_y_mm - P[:, 1], 0.0) / 6.0)
-        return np.asarray(1.0 / (1.0 + np.exp(-3.0 * logit)))
+    def _fg_density(self, P: np.ndarray) -> np.ndarray:
+        """Fibroglandular volume fraction in [0, 1] (the rest of the breast is fat), from the texture grid."""
+        return _trilinear(self._tex, (P - self._tex_origin) * (1.0 / TEXTURE_SPACING_MM))
 
     def properties_at(self, points_patient: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """``(label, fat_fraction)`` per point: the water-like compartment's :class:`Tissue` (int8) and the
@@ -232,7 +255,7 @@ class Phantom:
         if inside.any():
             Pi = P[inside]
             d = depth[inside]
-            fg = self._fg_density(Pi, d)
+            fg = self._fg_density(Pi)
             li = np.where(fg >= 0.5, int(Tissue.FIBROGLANDULAR), int(Tissue.FAT)).astype(np.int8)
             fi = 1.0 - fg
             skin = d < self.skin_mm
