@@ -466,9 +466,12 @@ class RobotClient:
             with self._lock:
                 self._status = st
                 p = None
-                if self._awaiting_status:
-                    ident2 = self._awaiting_status.popleft()
-                    p = self._pending.pop(ident2, None)
+                head = self._awaiting_status[0] if self._awaiting_status else None
+                # The STATUS right after ACK_<id> answers <id>; a controller that names the command it
+                # answers ("device", our extension) is trusted over stream order.
+                if head is not None and (st.device is None or st.device.endswith(f"_{head}")):
+                    self._awaiting_status.popleft()
+                    p = self._pending.pop(head, None)
             if p is not None:
                 p.status = st
                 p.done.set()

@@ -75,8 +75,8 @@ def test_our_client_talks_to_a_pyigtl_server(pyigtl_server: pyigtl.OpenIGTLinkSe
     stop = threading.Event()
     state = {"state": "START_UP"}
 
-    def status(ok: bool, reason: str | None = None) -> pyigtl.StringMessage:
-        body = {"state": state["state"], "ok": ok, "reason": reason, "frame": "robot", "moving": False}
+    def status(ok: bool, reason: str | None = None, **extra: object) -> pyigtl.StringMessage:
+        body = {"state": state["state"], "ok": ok, "reason": reason, "frame": "robot", "moving": False, **extra}
         return pyigtl.StringMessage(json.dumps(body), device_name="STATUS")
 
     def controller_loop() -> None:
@@ -91,6 +91,8 @@ def test_our_client_talks_to_a_pyigtl_server(pyigtl_server: pyigtl.OpenIGTLinkSe
                 _, _, ident = msg.device_name.partition("_")
                 server.send_message(pyigtl.StringMessage(msg.string, device_name=f"ACK_{ident}"), wait=False)
                 if msg.device_name.startswith("CMD_") and msg.string in ("MANUAL", "STOP"):
+                    if msg.string == "STOP":  # a STATUS naming another command must not be taken as the answer
+                        server.send_message(status(False, "busy", device="CMD_999"), wait=False)
                     state["state"] = msg.string
                     server.send_message(status(True), wait=False)
                 else:
