@@ -254,3 +254,50 @@ def test_real_step_rate_is_bounded_by_the_config() -> None:
 
 def test_fast_fixture_rates_are_used(controller: SimController) -> None:
     assert all(j.rate_hz == FAST_HZ for j in controller.bank.joints)
+
+
+def test_non_rigid_registration_is_refused(client: RobotClient, controller: SimController) -> None:
+    client.set_state("CALIBRATION")
+    sheared = np.eye(4)
+    sheared[0, 1] = 0.2
+    e = refused(client.send_raw, "CLB", pyigtl.TransformMessage(sheared))
+    assert e.reason == "unknownCommand" and "rigid" in e.status["detail"]
+    assert refused(client.set_state, "PLANNING").reason == "notRegistered"  # nothing was stored
+
+
+def test_targets_in_the_robot_frame_before_registration() -> None:
+    cfg = SimControllerConfig(port=0, step_rate_loaded_hz=FAST_HZ, step_rate_unloaded_hz=FAST_HZ,
+                              require_registration=False)
+    with SimController(cfg) as ctl, RobotClient(port=ctl.port) as c:
+        c.set_state("CALIBRATION")
+        assert c.set_state("PLANNING").frame == "robot"
+        c.set_state("TARGETING")
+        T = np.eye(4)
+        T[:3, 3] = [4.0, -2.0, 110.0]
+        st, reach = c.send_target(T)
+        assert st.ok and st.frame == "robot"
+        np.testing.assert_allclose(reach[:3, 3], T[:3, 3], atol=0.5)
+
+
+def test_garbage_on_the_wire_drops_only_that_connection(controller: SimController) -> None:
+    import socket
+
+    s = socket.create_connection(("127.0.0.1", controller.port))
+    s.sendall(b"\x00\x01" + b"X" * 56 + b"\xff" * 16)  # a header claiming an absurd body size
+    s.settimeout(0.5)
+    closed = False
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        try:
+            if not s.recv(65536):
+                closed = True  # the controller hung up on the bad stream
+                break
+        except TimeoutError:
+            continue
+        except OSError:
+            closed = True
+            break
+    s.close()
+    assert closed
+    with RobotClient(port=controller.port) as c:
+        assert c.set_state("MANUAL").ok
