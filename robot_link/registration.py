@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import ndimage
 
-from tracker_core.geometry import FloatArray, check_affine, transform_points
+from tracker_core.geometry import FloatArray, check_affine, invert_transform, transform_points
 
 from .model_config import RobotModelConfig
 
@@ -62,6 +62,11 @@ class RegistrationResult:
     @property
     def n_matched(self) -> int:
         return int(np.sum(self.assignment >= 0))
+
+    @property
+    def T_robot_patient(self) -> FloatArray:
+        """The inverse, as the ``CLB_<id>`` body expects it (``RobotClient.send_registration``)."""
+        return invert_transform(self.T_patient_robot, "T_patient_robot")
 
 
 def detect_fiducials(

@@ -56,6 +56,7 @@ def test_synthetic_volume_gives_the_placement_within_half_a_mm_and_degree(seed: 
     assert dt < 0.5 and dang < 0.5
     assert res.n_matched == 6 and res.rms_mm < 0.3
     assert np.all(res.residuals_mm < 0.5)
+    np.testing.assert_allclose(res.T_robot_patient @ res.T_patient_robot, np.eye(4), atol=1e-12)
     # Each detection was labelled with the right fiducial, in whatever order it was found.
     found = res.detections.centres_patient_mm[res.assignment]
     np.testing.assert_allclose(found, fid, atol=0.5)
