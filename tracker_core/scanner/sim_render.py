@@ -18,7 +18,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from tracker_core.geometry import FloatArray, SlicePose, invert_affine, transform_points
+from tracker_core.geometry import FloatArray, SlicePose, transform_points
 from tracker_core.volume import Volume
 
 #: Outer diameters (mm) by gauge (shared/physics.md).
@@ -130,7 +130,7 @@ def ellipsoid_phantom(shape_kji: tuple[int, int, int] = (48, 96, 96), spacing_mm
 
 
 class VolumeResliceRenderer:
-    """Reslices a static ``Volume`` (trilinear, averaged over the slice thickness) and darkens a
+    """Reslices a static ``Volume`` (``Volume.reslice``: trilinear, averaged over the slice thickness) and darkens a
     cylinder of the needle's diameter where the world's needle crosses the slab. No MR physics."""
 
     def __init__(self, volume: Volume | None = None, world: WorldSource | None = None, noise_sd: float = 0.0,
@@ -139,24 +139,13 @@ class VolumeResliceRenderer:
         self.world = world
         self.noise_sd = float(noise_sd)
         self._rng = np.random.default_rng(seed)
-        self._T_voxel_patient = invert_affine(self.volume.T_patient_voxel)
 
     def render_slice(self, pose: SlicePose, shape: tuple[int, int], spacing_mm: tuple[float, float],
                      thickness_mm: float) -> tuple[np.ndarray, dict[str, Any]]:
-        from scipy.ndimage import map_coordinates
-
         rows, cols = int(shape[0]), int(shape[1])
-        T = pose.T_patient_pixel((rows, cols), spacing_mm)
-        vv, uu = np.meshgrid(np.arange(rows, dtype=np.float64), np.arange(cols, dtype=np.float64), indexing="ij")
-        img = np.zeros((rows, cols), dtype=np.float64)
-        offsets = (-thickness_mm / 3.0, 0.0, thickness_mm / 3.0) if thickness_mm > 0 else (0.0,)
-        for w in offsets:
-            pix = np.stack([uu.ravel(), vv.ravel(), np.full(uu.size, w)], axis=1)
-            ijk = transform_points(self._T_voxel_patient, transform_points(T, pix))
-            img += map_coordinates(self.volume.array.astype(np.float64, copy=False),
-                                   [ijk[:, 2], ijk[:, 1], ijk[:, 0]], order=1, mode="constant",
-                                   cval=0.0).reshape(rows, cols)
-        img /= len(offsets)
+        img, T = self.volume.reslice(pose, (rows, cols), spacing_mm, order=1, thickness_mm=float(thickness_mm),
+                                     n_samples=3 if thickness_mm > 0 else None)
+        uu, vv = np.meshgrid(np.arange(cols, dtype=np.float64), np.arange(rows, dtype=np.float64), indexing="xy")
         truth: dict[str, Any] = {"renderer": "volume-reslice", "needle": None, "needle_in_slice": False}
         needle = self.world.needle() if self.world is not None else None
         if needle is not None:
