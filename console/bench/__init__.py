@@ -18,6 +18,7 @@ BENCHES: dict[str, str] = {
     "hit-rate": "console.bench.hit_rate",
     "timing": "console.bench.timing",
     "fluoro": "console.bench.fluoro",
+    "robot-link": "robot_link.link_bench",
 }
 
 
