@@ -55,7 +55,7 @@ from console.worker.requests import (
 from .control import ControlArbiter
 from .model import GROUP_NAMES, ConsoleModel, Snapshot, kinematic_needle
 from .mpr import PLANES, PlaneImage, crop_to_tissue, extract_plane, intensity_window, n_slices, slice_index_of
-from .overlays import SliceMarks, render_slice
+from .overlays import SliceMarks, display_scale, render_slice
 from .scene import ConsoleScene
 from .selection import Selection
 from .surface import body_surface, lesion_surface
@@ -463,7 +463,8 @@ class ConsoleApp:
             marks = self._marks(s)
             marks.title = f"{plane.upper()} {idx + 1}/{n_slices(vol, plane)}"
             w, lv = view.wl()
-            view.image.image = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks, scale=2)
+            view.image.image = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks,
+                                            scale=display_scale(pi.shape[1]))
             rgb3d = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks, scale=2,
                                  annotate=False)
             self.scene.show_plane(f"/preop/{plane}", rgb3d, pi.T_patient_pixel, pi.shape, pickable=True,
@@ -496,7 +497,8 @@ class ConsoleApp:
             marks.bottom_left = f"latency {lat:.0f} ms{conf}"
             w, lv = view.wl()
             T = np.asarray(f.T_patient_pixel, dtype=np.float64)
-            view.image.image = render_slice(img, T, window=w, level=lv, marks=marks, scale=2)
+            view.image.image = render_slice(img, T, window=w, level=lv, marks=marks,
+                                            scale=display_scale(int(img.shape[1])))
             rgb3d = render_slice(img, T, window=w, level=lv, marks=marks, scale=2, annotate=False)
             self.scene.live_slice(g, rgb3d, T, (int(img.shape[0]), int(img.shape[1])), d.show("live"))
 

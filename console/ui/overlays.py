@@ -145,14 +145,15 @@ def _dashed(img: np.ndarray, p0: tuple[int, int], p1: tuple[int, int], color: RG
         cv2.line(img, (int(q0[0]), int(q0[1])), (int(q1[0]), int(q1[1])), color, 1, cv2.LINE_AA)
 
 
-def _point(img: np.ndarray, xy: tuple[int, int], w_mm: float, color: RGB, label: str) -> None:
+def _point(img: np.ndarray, xy: tuple[int, int], w_mm: float, color: RGB, label: str | None) -> None:
     if abs(w_mm) <= IN_PLANE_MM:
         cv2.circle(img, xy, 5, color, -1, cv2.LINE_AA)
         cv2.circle(img, xy, 6, (0, 0, 0), 1, cv2.LINE_AA)
     else:
         cv2.circle(img, xy, 6, color, 1, cv2.LINE_AA)
-        label = f"{label} {w_mm:+.0f}mm"
-    _text(img, label, (xy[0] + 8, xy[1] - 6), color, 0.4)
+        label = None if label is None else f"{label} {w_mm:+.0f}mm"
+    if label is not None:
+        _text(img, label, (xy[0] + 8, xy[1] - 6), color, 0.4)
 
 
 def render_slice(image: np.ndarray, T_patient_pixel: np.ndarray, *, window: float, level: float,
@@ -204,17 +205,18 @@ def render_slice(image: np.ndarray, T_patient_pixel: np.ndarray, *, window: floa
                 cv2.drawMarker(out, cx, RED, cv2.MARKER_CROSS, 12, 1, cv2.LINE_AA)
     if m.entry is not None:
         xy, dw = view.project(m.entry)
-        _point(out, xy, dw, RED, "entry")
+        _point(out, xy, dw, RED, "entry" if annotate else None)
     if m.tip is not None:
         xy, dw = view.project(m.tip)
-        _point(out, xy, dw, YELLOW, "tip")
+        _point(out, xy, dw, YELLOW, "tip" if annotate else None)
     if m.target is not None:
         xy, dw = view.project(m.target)
         size = 16 if abs(dw) <= IN_PLANE_MM else 10
         cv2.drawMarker(out, xy, ORANGE, cv2.MARKER_TILTED_CROSS if abs(dw) > IN_PLANE_MM else cv2.MARKER_CROSS,
                        size, 1, cv2.LINE_AA)
-        _text(out, "target" if abs(dw) <= IN_PLANE_MM else f"target {dw:+.0f}mm", (xy[0] + 9, xy[1] + 14),
-              ORANGE, 0.4)
+        if annotate:
+            _text(out, "target" if abs(dw) <= IN_PLANE_MM else f"target {dw:+.0f}mm", (xy[0] + 9, xy[1] + 14),
+                  ORANGE, 0.4)
     if m.measure:
         pts = [view.project(p)[0] for p in m.measure[:2]]
         for p in pts:
@@ -223,7 +225,8 @@ def render_slice(image: np.ndarray, T_patient_pixel: np.ndarray, *, window: floa
             cv2.line(out, pts[0], pts[1], CYAN, 1, cv2.LINE_AA)
             dist = float(np.linalg.norm(np.asarray(m.measure[1], float) - np.asarray(m.measure[0], float)))
             mid = ((pts[0][0] + pts[1][0]) // 2 + 6, (pts[0][1] + pts[1][1]) // 2 - 6)
-            _text(out, f"{dist:.1f} mm", mid, CYAN, 0.45)
+            if annotate:
+                _text(out, f"{dist:.1f} mm", mid, CYAN, 0.45)
 
     if not annotate:
         return out
@@ -249,6 +252,11 @@ def render_slice(image: np.ndarray, T_patient_pixel: np.ndarray, *, window: floa
         cv2.line(out, (x1, y - 4), (x1, y + 4), WHITE, 1)
         _text(out, "10 mm", (x1, y + 15), WHITE, 0.35, anchor="right")
     return out
+
+
+def display_scale(width_px: int, target_px: int = 380) -> int:
+    """Integer upsampling that brings an image ``width_px`` wide to about ``target_px`` (at least 2)."""
+    return max(2, round(target_px / max(int(width_px), 1)))
 
 
 def blank_view(text: str, size: tuple[int, int] = (256, 256)) -> np.ndarray:

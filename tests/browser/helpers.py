@@ -59,3 +59,21 @@ def screen_point(app: Any, page: Any, p_patient: np.ndarray, timeout_s: float = 
     x = 0.5 + 0.5 * pc[0] / (pc[2] * t * aspect)
     y = 0.5 + 0.5 * pc[1] / (pc[2] * t)
     return box["x"] + x * box["width"], box["y"] + y * box["height"]
+
+
+_TIMED_CLICK_JS = """([name, selector]) => new Promise((resolve, reject) => {
+  const button = [...document.querySelectorAll('button')].find(b => b.innerText.trim() === name && !b.disabled);
+  if (!button) { reject(new Error('no enabled button ' + name)); return; }
+  const t0 = performance.now();
+  const done = () => { if (document.querySelector(selector)) { obs.disconnect(); resolve(performance.now() - t0); } };
+  const obs = new MutationObserver(done);
+  obs.observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true});
+  button.click();
+  setTimeout(() => { obs.disconnect(); reject(new Error('timeout waiting for ' + selector)); }, 30000);
+})"""
+
+
+def timed_click(page: Any, name: str, selector: str) -> float:
+    """Click button ``name`` inside the page and return the ms until ``selector`` matches (measured by the
+    browser's clock, so Playwright's own overhead is not counted)."""
+    return float(page.evaluate(_TIMED_CLICK_JS, [name, selector]))

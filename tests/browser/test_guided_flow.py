@@ -21,7 +21,7 @@ from console.ui.mpr import slice_index_of
 from console.worker import ProcedureWorker, State
 
 from .conftest import open_console
-from .helpers import click_button, screen_point, wait_state
+from .helpers import click_button, screen_point, timed_click, wait_state
 from .procedure_double import ProcedureDouble
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
@@ -109,16 +109,15 @@ def test_guided_flow_to_target(browser: Any, console: tuple[ConsoleApp, Procedur
     page.get_by_text("Needle estimate").wait_for(timeout=60_000)
     page.get_by_text(re.compile(r"acq \d\d:\d\d:\d\d\.\d{3} · latency \d+ ms")).first.wait_for()
 
-    # responsiveness while tracking runs: button → acknowledgement, and → new state, in the browser
-    t0 = time.monotonic()
-    click_button(page, "Pause")
-    page.locator("#ui-ack[data-ack='Pause']").wait_for(timeout=10_000)
-    t_ack = time.monotonic() - t0
+    # responsiveness while tracking runs: button → acknowledgement in the page, and → the new state
+    t_ack_ms = timed_click(page, "Pause", "#ui-ack[data-ack='Pause']")
     wait_state(page, "paused", 30)
-    t_state = time.monotonic() - t0
+    t_state_ms = timed_click(page, "Resume tracking", "#worker-state[data-state='tracking']")
+    t_pause_state_ms = timed_click(page, "Pause", "#worker-state[data-state='paused']")
     _shot(page, artifacts, "06-tracking-paused")
     (artifacts / "responsiveness.json").write_text(json.dumps(
-        {"pause_ack_s": t_ack, "pause_state_s": t_state, "note": "button click to DOM change, while tracking"}))
+        {"pause_ack_ms": t_ack_ms, "resume_state_ms": t_state_ms, "pause_state_ms": t_pause_state_ms,
+         "note": "button click to DOM change, browser clock, while tracking runs"}))
 
     click_button(page, "Resume tracking")
     wait_state(page, "target_reached", 150)
