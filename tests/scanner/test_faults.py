@@ -184,3 +184,44 @@ def test_garbage_and_foreign_messages_do_not_break_the_stream(raw_ws_server: tup
         assert st.rejected == {"malformedJson": 1, "missingField": 1} and st.ignored == 1 and st.accepted == 1
     finally:
         s.stop()
+
+
+def test_start_has_its_own_longer_timeout(sim: SimulatedScanner) -> None:
+    c = make_client(sim, timeout_s=0.2, start_stop_timeout_s=0.6)
+    try:
+        c.register(simulator_licence_path())
+        c.request_control()
+        rt = c.find_template(interactive=True)
+        inject(sim, kind="delay", ms=400, service="templateExecution", call="start")
+        c.start(rt.id)  # 0.4 s is within start's 0.6 s, though beyond the 0.2 s of other calls
+        c.stop()
+        inject(sim, kind="delay", ms=1500, service="templateExecution", call="stop")
+        with pytest.raises(ScannerTimeout, match="templateExecution/stop"):
+            c.stop()
+    finally:
+        c.close()
+
+
+def test_scanner_going_away_mid_scan_is_reported_without_hanging() -> None:
+    from tracker_core.scanner.sim_render import VolumeResliceRenderer, ellipsoid_phantom
+    from tracker_core.scanner.sim_server import SimScannerConfig
+
+    sim = SimulatedScanner(VolumeResliceRenderer(ellipsoid_phantom((8, 32, 32), 6.0)),
+                           config=SimScannerConfig(port=0, ws_port=0, slice_period_s=0.02)).start()
+    c = make_client(sim, connect_retries=1, backoff_initial_s=0.01)
+    try:
+        stream = scanning(c)
+        sim.stop()
+        deadline = time.monotonic() + 5.0
+        while stream.stats.disconnects < 1 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert stream.stats.disconnects >= 1 and not stream.connected
+        with pytest.raises(ScannerDisconnected):
+            c.execution_state()
+        stream.drain()
+        with pytest.raises(ScannerTimeout):  # still trying to reconnect: no frame, no hang
+            stream.get(0.3)
+        assert stream.stats.connect_failures >= 1
+    finally:
+        c.close()
+        sim.stop()

@@ -212,7 +212,11 @@ class AccessIClient:
         """Register with a licence (a ``Licence`` or the path of a licence file); returns the session id."""
         lic = licence if isinstance(licence, Licence) else load_licence(licence)
         r = self._post("authorization", "register", {"license": lic.block, "name": self.client_name}, session=False)
-        sid = get_field(r.body, "sessionId", "authorization/register")
+        sid = r.get("sessionId")
+        if sid is None and isinstance(r.value, dict):  # tolerate the id inside "value"
+            sid = r.value.get("sessionId")
+        if not sid:
+            raise ScannerProtocolError("authorization/register: reply has no sessionId")
         self.session_id = str(sid)
         self.privilege_level = str(r.get("privilegeLevel", ""))
         log.info("registered with the scanner as %r (privilege %s)", self.client_name, self.privilege_level)

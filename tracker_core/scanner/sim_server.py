@@ -127,6 +127,8 @@ class SimulatedScanner:
     def start(self, timeout_s: float = 20.0) -> SimulatedScanner:
         if self._thread is not None:
             return self
+        if self._stopping:
+            raise RuntimeError("a stopped SimulatedScanner cannot be restarted; make a new one")
         self._socks = [self._bind(self.config.port), self._bind(self.config.ws_port)]
         self.port = self._socks[0].getsockname()[1]
         self.ws_port = self._socks[1].getsockname()[1]
@@ -197,7 +199,7 @@ class SimulatedScanner:
         wsapp = Starlette(routes=[WebSocketRoute("/{path:path}", self._ws)])
         common: dict[str, Any] = {"ssl_certfile": str(self.cert_path), "ssl_keyfile": str(self.key_path),
                                   "log_level": "warning", "access_log": False, "lifespan": "off",
-                                  "timeout_graceful_shutdown": 1, "timeout_keep_alive": 75}
+                                  "timeout_graceful_shutdown": 0.5, "timeout_keep_alive": 75}
         http = uvicorn.Server(uvicorn.Config(rest, **common))
         wss = uvicorn.Server(uvicorn.Config(wsapp, ws_ping_interval=None, **common))
         self._servers = [http, wss]
@@ -251,7 +253,8 @@ class SimulatedScanner:
 
         path_ok = ws.url.path.strip("/").lower() == "src"
         sid = ws.query_params.get("sessionId", "")
-        if not path_ok or time.monotonic() < self._ws_refuse_until or self.state.session_for_websocket(sid) is None:
+        if (self._stopping or not path_ok or time.monotonic() < self._ws_refuse_until
+                or self.state.session_for_websocket(sid) is None):
             await ws.close(code=1008)
             return
         await ws.accept()
