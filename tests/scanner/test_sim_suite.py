@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from console.sim_suite import ScenarioError, SimSuite, SimSuiteConfig
+from tracker_core.geometry import SlicePose
 from tracker_core.scanner import AccessIClient, simulator_licence_path
 
 pytestmark = pytest.mark.timeout(90)
@@ -84,3 +85,34 @@ def test_sim_world_command_serves_and_writes_its_certificate(tmp_path: Path) -> 
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_frames_are_rendered_with_the_robots_real_needle(tmp_path: Path) -> None:
+    pytest.importorskip("robot_link.sim_controller")
+    cfg = SimSuiteConfig(scanner_port=0, ws_port=0, robot_port=0, slice_period_s=0.03, volume_spacing_mm=6.0,
+                         robot_initial_steps=INSERTED_30MM)
+    with SimSuite(cfg) as suite:
+        tip = suite.robot.truth().tip_patient_mm
+        c = AccessIClient(suite.scanner_url, ws_url=suite.scanner_ws_url, ca_pem=suite.scanner_cert_pem)
+        try:
+            c.register(simulator_licence_path())
+            stream = c.open_image_stream()
+            c.request_control()
+            rt = c.find_template(interactive=True)
+            axial = SlicePose.from_vectors(tip, [0, 0, 1], [1, 0, 0], [0, 1, 0])
+            c.open_template(rt.id)
+            for g in range(3):
+                c.set_base_resolution(g, 64)
+                c.set_field_of_view_read(g, 128.0)
+            c.set_slice_pose(0, axial)
+            c.close_template()
+            c.start(rt.id)
+            stream.wait_for_geometry(0, axial, timeout_s=20.0)
+            truth = c.call("GET", "simulation", "getTruth").value
+            drawn = truth["lastFrameTruth"]["0"]
+            assert drawn["renderer"] == "mrsim"
+            assert np.allclose(drawn["needle"]["tip_patient"], tip, atol=1e-6)  # the REAL tip, from the robot
+            assert drawn["artifact_pixels"] > 0
+            c.stop()
+        finally:
+            c.close()
