@@ -178,7 +178,37 @@ def bench_dipole() -> tuple[list[dict[str, Any]], dict[str, Any]]:
                                "rel_err": round(abs(cf - fv) / abs(fv), 4)})
     shaft = [t["rel_err"] for t in trials if t["part"] in ("shaft", "shaft-3d")]
     tip = [t["rel_err"] for t in trials if t["part"] == "tip-axis"]
-    return trials, {"dipole_shaft_max_rel_err": max(shaft), "dipole_tip_axis_max_rel_err": max(tip)}
+    summary: dict[str, Any] = {"dipole_shaft_max_rel_err": max(shaft), "dipole_tip_axis_max_rel_err": max(tip)}
+    # near the tip, off axis: closed form alone vs closed form + dipole tip correction, against an
+    # independent convolution on a 0.15 mm grid (error relative to max(|field|, 1 % of Δχ))
+    vox4, n4 = 0.15, 160
+    tip4 = np.array([79.5, 79.5, 100.0])
+    for shape in ("flat", "conical", "bevel"):
+        m4 = needle_mask((n4, n4, n4), vox4, a3, tip_index_ijk=tip4, axis_ijk=(0, 0, 1), tip=shape)  # type: ignore[arg-type]
+        t_mm = tip4 * vox4
+        L4 = t_mm[2] + 0.5 * vox4
+        cf_n = Needle(t_mm, (0, 0, 1), length_mm=L4, diameter_mm=2 * a3)
+        dp_n = Needle(t_mm, (0, 0, 1), length_mm=L4, diameter_mm=2 * a3, tip_shape=shape, tip_model="dipole")
+        for theta in (90.0, 45.0, 0.0):
+            th = math.radians(theta)
+            b = np.array([math.sin(th), 0.0, math.cos(th)])
+            f4 = dipole_field(m4, vox4, b)
+            e_cf, e_dp = [], []
+            for rr in (1.5, 2.0, 3.0):
+                for dv in ((0, 0, 1), (1, 0, 1), (1, 0, 0.3), (0, 1, 0.5), (-1, 0, 0.5)):
+                    p = t_mm + rr * a3 * np.asarray(dv, float) / np.linalg.norm(dv)
+                    idx = p / vox4
+                    ref = float(ndimage.map_coordinates(f4, [[idx[2]], [idx[1]], [idx[0]]], order=1)[0])
+                    sc = max(abs(ref), 0.01 * DELTA_CHI_TITANIUM)
+                    e_cf.append(abs(float(cf_n.field_relative(p[None, :], b)[0]) - ref) / sc)
+                    e_dp.append(abs(float(dp_n.field_relative(p[None, :], b)[0]) - ref) / sc)
+            trials.append({"what": "tip-model", "tip": shape, "theta_deg": theta,
+                           "closed_form_max_rel_err": round(max(e_cf), 3),
+                           "with_dipole_tip_max_rel_err": round(max(e_dp), 3)})
+    tm = [t for t in trials if t["what"] == "tip-model"]
+    summary["tip_closed_form_max_rel_err"] = max(t["closed_form_max_rel_err"] for t in tm)
+    summary["tip_dipole_model_max_rel_err"] = max(t["with_dipole_tip_max_rel_err"] for t in tm)
+    return trials, summary
 
 
 def artifact_diameter(gauge: int, theta: float, b0: float) -> float:

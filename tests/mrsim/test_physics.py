@@ -200,3 +200,42 @@ def test_readout_displacement_makes_the_artifact_asymmetric_and_flips_with_the_r
     assert np.abs(a[crop, crop] - a[crop, crop][::-1, :]).mean() > 5.0  # not symmetric along read (rows)
     np.testing.assert_allclose(a[crop, crop], b[crop, crop][::-1, :], rtol=0.05, atol=3.0)
     assert a.max() > 1.3 * float(np.median(a))  # pile-up brighter than the background
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("tip", ["flat", "conical"])
+def test_dipole_tip_model_matches_an_independent_convolution_near_the_tip(tip: str) -> None:
+    """Closed form + tip correction (0.2 mm basis) vs a full convolution on another grid (0.25 mm)."""
+    from scipy import ndimage
+
+    vox, n, a = 0.25, 96, 1.055
+    tip_idx = np.array([47.5, 47.5, 64.0])
+    m = needle_mask((n, n, n), vox, a, tip_index_ijk=tip_idx, axis_ijk=(0, 0, 1), tip=tip)  # type: ignore[arg-type]
+    tip_mm = tip_idx * vox
+    length = tip_mm[2] + 0.5 * vox
+    plain = Needle(tip_mm, (0, 0, 1), length_mm=length, diameter_mm=2 * a)
+    shaped = Needle(tip_mm, (0, 0, 1), length_mm=length, diameter_mm=2 * a, tip_shape=tip, tip_model="dipole")
+    b = np.array([math.sin(math.radians(45)), 0.0, math.cos(math.radians(45))])
+    f = dipole_field(m, vox, b)
+    err_plain, err_dipole = [], []
+    for rr in (1.5, 2.0, 3.0):
+        for dv in ((0, 0, 1), (1, 0, 1), (1, 0, 0.3), (0, 1, 0.5)):
+            p = tip_mm + rr * a * np.asarray(dv, float) / np.linalg.norm(dv)
+            idx = p / vox
+            ref = float(ndimage.map_coordinates(f, [[idx[2]], [idx[1]], [idx[0]]], order=1)[0])
+            scale = max(abs(ref), 0.01 * DELTA_CHI_TITANIUM)
+            err_plain.append(abs(float(plain.field_relative(p[None, :], b)[0]) - ref) / scale)
+            err_dipole.append(abs(float(shaped.field_relative(p[None, :], b)[0]) - ref) / scale)
+    assert max(err_dipole) < 0.10
+    assert max(err_plain) > 2 * max(err_dipole)  # the correction is doing something
+
+
+def test_shaped_tips_use_the_dipole_model_and_bad_tip_options_are_refused() -> None:
+    from tracker_core.mrsim import NeedleError
+
+    n = Needle((0, 0, 0), (0, 0, 1), tip_shape="bevel")
+    assert n.tip_model == "dipole"
+    with pytest.raises(NeedleError, match="tip_shape"):
+        Needle((0, 0, 0), (0, 0, 1), tip_shape="round")
+    with pytest.raises(NeedleError, match="tip_model"):
+        Needle((0, 0, 0), (0, 0, 1), tip_model="fem")

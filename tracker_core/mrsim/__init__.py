@@ -28,6 +28,7 @@ from .simulator import (
     SimulationError,
     SliceResult,
 )
+from .tip_field import TipBasis, tip_basis
 from .tissues import Tissue
 
 __all__ = [
@@ -47,6 +48,7 @@ __all__ = [
     "SequenceParams",
     "SimulationError",
     "SliceResult",
+    "TipBasis",
     "Tissue",
     "bssfp_signal",
     "dipole_field",
@@ -56,4 +58,5 @@ __all__ = [
     "needle_gauge_diameter_mm",
     "needle_mask",
     "shaft_and_tip_field",
+    "tip_basis",
 ]

@@ -49,9 +49,16 @@ class Needle:
     from ``tip − length_mm·direction`` (the hub end) to ``tip``. ``gauge`` picks the outer diameter
     (:func:`needle_gauge_diameter_mm`) unless ``diameter_mm`` is given. ``delta_chi`` is the volume
     susceptibility relative to tissue (titanium by default). Immutable after construction.
+
+    ``tip_shape``: ``"flat"`` (the closed form's end face), ``"conical"`` (trocar-like point of half-angle
+    ``tip_angle_deg``) or ``"bevel"`` (one face at ``tip_angle_deg`` to the axis). ``tip_model``:
+    ``"closed_form"`` or ``"dipole"`` (add the Fourier-dipole tip correction of
+    :mod:`tracker_core.mrsim.tip_field`; computed once per geometry, ~2 s). Shaped tips always use
+    ``"dipole"``. ``tip_patient`` is the tip on the axis (for a bevel, its point lies one radius off-axis).
     """
 
-    __slots__ = ("delta_chi", "diameter_mm", "direction_patient", "gauge", "length_mm", "radius_mm", "tip_patient")
+    __slots__ = ("delta_chi", "diameter_mm", "direction_patient", "gauge", "length_mm", "radius_mm",
+                 "tip_angle_deg", "tip_model", "tip_patient", "tip_shape")
 
     tip_patient: FloatArray
     direction_patient: FloatArray
@@ -60,10 +67,14 @@ class Needle:
     diameter_mm: float
     delta_chi: float
     radius_mm: float
+    tip_shape: str
+    tip_angle_deg: float
+    tip_model: str
 
     def __init__(self, tip_patient: ArrayLike, direction_patient: ArrayLike, length_mm: float = 150.0,
                  gauge: int = 14, diameter_mm: float | None = None,
-                 delta_chi: float = DELTA_CHI_TITANIUM) -> None:
+                 delta_chi: float = DELTA_CHI_TITANIUM, *, tip_shape: str = "flat", tip_angle_deg: float = 30.0,
+                 tip_model: str = "closed_form") -> None:
         tip = _vec3(tip_patient, "tip_patient")
         d = _vec3(direction_patient, "direction_patient")
         n = float(np.linalg.norm(d))
@@ -82,12 +93,21 @@ class Needle:
                 raise NeedleError(f"Needle.diameter_mm must be in (0, 20) mm, got {diameter_mm!r}")
         if not (math.isfinite(delta_chi) and abs(delta_chi) < 1e-2):
             raise NeedleError(f"Needle.delta_chi must be a small susceptibility difference, got {delta_chi!r}")
+        if tip_shape not in ("flat", "conical", "bevel"):
+            raise NeedleError(f"Needle.tip_shape must be 'flat', 'conical' or 'bevel', got {tip_shape!r}")
+        if tip_model not in ("closed_form", "dipole"):
+            raise NeedleError(f"Needle.tip_model must be 'closed_form' or 'dipole', got {tip_model!r}")
+        if not (math.isfinite(tip_angle_deg) and 5.0 <= tip_angle_deg <= 80.0):
+            raise NeedleError(f"Needle.tip_angle_deg must be in [5, 80] degrees, got {tip_angle_deg!r}")
+        if tip_shape != "flat":
+            tip_model = "dipole"
         tip.setflags(write=False)
         dn = d / n
         dn.setflags(write=False)
         for name, value in (("tip_patient", tip), ("direction_patient", dn), ("length_mm", float(length_mm)),
                             ("gauge", int(gauge)), ("diameter_mm", dia), ("delta_chi", float(delta_chi)),
-                            ("radius_mm", 0.5 * dia)):
+                            ("radius_mm", 0.5 * dia), ("tip_shape", tip_shape),
+                            ("tip_angle_deg", float(tip_angle_deg)), ("tip_model", tip_model)):
             object.__setattr__(self, name, value)
 
     def __setattr__(self, name: str, value: object) -> None:
@@ -167,18 +187,31 @@ class Needle:
         P = np.asarray(points_patient, dtype=np.float64).reshape(-1, 3)
         b = np.asarray(b0_dir, dtype=np.float64).reshape(3)
         b = b / np.linalg.norm(b)
-        out = shaft_and_tip_field(P, self.tip_patient, self.direction_patient, self.length_mm,
-                                  self.radius_mm, b, self.delta_chi)
-        return np.asarray(out)
+        out, _ = self.field_and_inside(P, b, hub_cutoff_mm=None)
+        return np.asarray(out, dtype=np.float64)
 
     def field_and_inside(self, points_patient: np.ndarray, b0_dir: np.ndarray,
                          hub_cutoff_mm: float | None = 100.0) -> tuple[np.ndarray, np.ndarray]:
         """(ΔBz/B0 as float32, inside-metal mask) in one pass; hub terms only within ``hub_cutoff_mm``."""
-        out = shaft_and_tip_field(points_patient, self.tip_patient, self.direction_patient, self.length_mm,
-                                  self.radius_mm, b0_dir, self.delta_chi, hub_cutoff_mm=hub_cutoff_mm,
+        P = np.asarray(points_patient, dtype=np.float64).reshape(-1, 3)
+        b = np.asarray(b0_dir, dtype=np.float64).reshape(3)
+        out = shaft_and_tip_field(P, self.tip_patient, self.direction_patient, self.length_mm,
+                                  self.radius_mm, b, self.delta_chi, hub_cutoff_mm=hub_cutoff_mm,
                                   return_inside=True)
         assert isinstance(out, tuple)
-        return out
+        field, inside = out
+        if self.tip_model == "dipole":
+            from .tip_field import local_frame, tip_basis, tip_correction
+
+            basis = tip_basis(self.radius_mm, self.tip_shape, self.tip_angle_deg, self.delta_chi)  # type: ignore[arg-type]
+            rel = P - self.tip_patient
+            near = np.flatnonzero(np.einsum("ij,ij->i", rel, rel) < basis.half_mm ** 2)
+            if near.size:
+                R = local_frame(self.direction_patient)
+                corr, ins = tip_correction(basis, rel[near] @ R.T, R @ b)
+                field[near] += corr
+                inside[near] = ins
+        return field, inside
 
 
 def _tail_integrals(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
