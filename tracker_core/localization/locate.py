@@ -104,7 +104,8 @@ def locate_needle(
     elif direction_hint is not None:
         orient = as_unit(direction_hint, "direction_hint")
 
-    line: MaskLine = fit_mask_line(mask, T, orient=orient, max_gap_mm=max_gap_mm)
+    expected = (prior.entry_patient, prior.tip_patient) if prior is not None else None
+    line: MaskLine = fit_mask_line(mask, T, orient=orient, max_gap_mm=max_gap_mm, expected_ends=expected)
     a = line.axis_patient
     art_entry, art_tip = line.start_patient, line.end_patient
 
@@ -114,6 +115,11 @@ def locate_needle(
     theta = angle_to_b0_deg(a, b0)
     off = table.lookup(theta, ro)
     entry = art_entry + off["entry_offset_mm"] * a
+    # Nearly parallel to B0 the shaft leaves no artifact: the mask is the tip's bloom, the entry is not seen.
+    entry_observed = theta >= float(table.meta.get("min_entry_angle_deg", 0.0))
+    if not entry_observed and prior is not None:
+        x = prior.entry_patient - art_tip
+        entry = art_tip + float(x @ a) * a
     tip = art_tip + off["tip_offset_mm"] * a
     r_perp = read - float(read @ a) * a
     rn = float(np.linalg.norm(r_perp))
@@ -181,4 +187,5 @@ def locate_needle(
         orientation_known=orient is not None,
         score=None if score is None else float(score),
         through_plane_fused=fused,
+        entry_observed=entry_observed,
     )

@@ -108,13 +108,20 @@ def _sample_mask(mask: NDArray[np.bool_], T_pixel_inplane: FloatArray, P: FloatA
 
 
 def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayLike | None = None,
-                  max_gap_mm: float | None = None, refine_iterations: int = 2) -> MaskLine:
+                  max_gap_mm: float | None = None, refine_iterations: int = 2,
+                  expected_ends: tuple[ArrayLike, ArrayLike] | None = None,
+                  expected_margin_mm: float = 10.0) -> MaskLine:
     """Fit the needle's centre line to ``mask`` and find the artifact's extent along it.
 
     ``orient`` (a patient-frame direction) fixes the sign of the axis (``axis · orient ≥ 0``); without it
     the axis's largest-magnitude component is made positive. ``max_gap_mm`` is the largest hole in the
     artifact the end walk steps over (default 3 pixels): a ragged end with detached specks beyond such a
     gap does not extend the needle.
+
+    ``expected_ends`` (two patient points, e.g. the predicted entry and tip) choose which pieces of a broken
+    artifact belong to the needle: every run of the walk that overlaps the expected extent (± the margin)
+    is kept and the ends are the outermost kept runs' ends. A needle nearly parallel to B0 has a faint,
+    broken shaft artifact and a separate bloom at the tip; without this the largest piece alone would win.
     """
     m = check_mask(mask)
     T = check_affine(T_patient_pixel, "T_patient_pixel")
@@ -213,6 +220,13 @@ def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayL
     mass = np.array([occ[s_:e_ + 1].sum() for s_, e_ in zip(starts, ends, strict=True)])
     r = int(np.argmax(mass))
     i0, i1 = int(starts[r]), int(ends[r])
+    if expected_ends is not None:
+        te = [float((np.asarray(p, dtype=np.float64).reshape(3) - c) @ a) for p in expected_ends]
+        lo, hi = min(te) - expected_margin_mm, max(te) + expected_margin_mm
+        kept = [(int(s_), int(e_)) for s_, e_, m_ in zip(starts, ends, mass, strict=True)
+                if ts[e_] >= lo and ts[s_] <= hi and m_ * dt >= 0.5 * px]
+        if kept:
+            i0, i1 = min(k[0] for k in kept), max(k[1] for k in kept)
     # Sub-pixel ends: from a point two pixels inside, add the occupancy integral out to two pixels beyond.
     w_in = round(2.0 * px / dt)
     w_out = round(2.0 * px / dt)

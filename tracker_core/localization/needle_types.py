@@ -118,6 +118,9 @@ class NeedleEstimate:
     """Segmentation score of the mask, if given."""
     through_plane_fused: bool = False
     """True when the out-of-plane coordinate came from the cross-section axis line."""
+    entry_observed: bool = True
+    """False when the needle ran so close to B0 that its shaft left no artifact: the entry is then the
+    prior's entry projected on the located axis (the mask is the tip's bloom only)."""
 
     @property
     def length_mm(self) -> float:

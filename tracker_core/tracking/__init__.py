@@ -25,6 +25,13 @@ from .slice_planner import (
     SlicePlanner,
     plane_contains_line,
 )
+from .tip_offset_calibration import (
+    DEFAULT_ANGLES_DEG,
+    OffsetSample,
+    calibrate_tip_offset,
+    collect_offset_samples,
+    table_from_samples,
+)
 from .tracker import (
     Acquisition,
     AxisEvent,
@@ -38,6 +45,7 @@ from .tracker import (
 )
 
 __all__ = [
+    "DEFAULT_ANGLES_DEG",
     "Acquisition",
     "AxisEstimate",
     "AxisEvent",
@@ -49,6 +57,7 @@ __all__ = [
     "MovementConfig",
     "MovementKind",
     "NeedleLine",
+    "OffsetSample",
     "PlannerConfig",
     "PlanningError",
     "SlicePlanner",
@@ -59,9 +68,12 @@ __all__ = [
     "UpdatePath",
     "analyse_movement",
     "axis_from_cross_sections",
+    "calibrate_tip_offset",
+    "collect_offset_samples",
     "cross_section_centre",
     "gate_cross_section",
     "gate_refined",
     "line_plane_intersection",
     "plane_contains_line",
+    "table_from_samples",
 ]

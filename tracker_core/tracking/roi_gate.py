@@ -55,15 +55,25 @@ def distance_to_segment(P: FloatArray, a: FloatArray, b: FloatArray) -> FloatArr
 
 def gate_cross_section(detections: Sequence[DetectionLike], T_patient_pixel: FloatArray, needle: NeedleLine,
                        margin_mm: float) -> tuple[DetectionLike, FloatArray] | None:
-    """The best detection whose centre lies within ``margin_mm`` of the predicted crossing, and its centre."""
+    """The detection within ``margin_mm`` of the predicted crossing that best combines score and closeness
+    (``score · exp(−½ (d / (margin/2))²)``), and its centre; None if none is within the margin.
+
+    A cross-section of a breast is full of dark, compact structures; closeness to where the robot put the
+    needle is the stronger evidence, so the nearest plausible detection wins over a slightly higher score.
+    """
     p = line_plane_intersection(needle, T_patient_pixel)
+    best: tuple[float, DetectionLike, FloatArray] | None = None
     for det in detections:
         if not det.mask.any():
             continue
         c = mask_points_patient(det.mask, T_patient_pixel).mean(axis=0)
-        if p is None or float(np.linalg.norm(c - p)) <= margin_mm:
-            return det, c
-    return None
+        d = 0.0 if p is None else float(np.linalg.norm(c - p))
+        if d > margin_mm:
+            continue
+        merit = float(det.score) * float(np.exp(-0.5 * (d / (0.5 * margin_mm)) ** 2))
+        if best is None or merit > best[0]:
+            best = (merit, det, c)
+    return None if best is None else (best[1], best[2])
 
 
 def gate_refined(detections: Sequence[DetectionLike], T_patient_pixel: FloatArray, needle: NeedleLine,

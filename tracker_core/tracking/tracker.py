@@ -92,6 +92,8 @@ class TrackerConfig:
     """A prior turned by more than this (robot re-oriented) restarts from the prior."""
     reset_shift_mm: float = 5.0
     """A prior entry moved by more than this restarts from the prior."""
+    min_confidence: float = 0.3
+    """An estimate below this confidence is reported as a miss (with the estimate as ``partial``)."""
     plane_match_mm: float = 0.5
     plane_match_deg: float = 0.5
     b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
@@ -393,6 +395,10 @@ class ThreeSliceTracker:
         if est is None:
             self._start_cycle("full")
             return self._miss("refined", why, t)
+        if est.confidence < self.config.min_confidence:
+            self._start_cycle("full")
+            return self._miss("refined", f"confidence {est.confidence:.2f} < {self.config.min_confidence}", t,
+                              partial=est)
         whole, why = self._is_whole(est)
         if not whole:
             plane = _pose_from_T(T, img.shape[:2])
@@ -433,6 +439,8 @@ class ThreeSliceTracker:
         self._search_poses = []
         self._search_results = []
         whole, why = self._is_whole(best)
+        if whole and best.confidence < self.config.min_confidence:
+            whole, why = False, f"confidence {best.confidence:.2f} < {self.config.min_confidence}"
         if not whole:
             self._start_cycle("full")
             return self._miss("search", f"not seen whole in {n_planes} planes: {why}", t, partial=best)
