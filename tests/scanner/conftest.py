@@ -36,6 +36,7 @@ def sim(scanner: SimulatedScanner, world: StaticWorld) -> Iterator[SimulatedScan
     with scanner.state.lock:
         for t in scanner.state.templates.values():
             if t.dimension == "2D":
+                t.is_interactive = True  # a test may have turned it off
                 for g in t.groups:
                     g.base_resolution, g.fov_read_mm = SMALL_MATRIX, SMALL_FOV_MM
     yield scanner

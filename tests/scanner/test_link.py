@@ -212,3 +212,23 @@ def test_client_can_send_get_parameters_as_a_query_string(sim: SimulatedScanner)
         c.close_template()
     finally:
         c.close()
+
+
+def test_move_slices_live_when_interactive_and_by_stop_set_start_otherwise(client: AccessIClient,
+                                                                           sim: SimulatedScanner) -> None:
+    stream, rt, _ = _start_realtime(client)
+    live = SlicePose.from_normal([0.0, 5.0, -8.0], [0.0, 0.0, 1.0]).normalized_for_access_i()
+    client.move_slices(rt.id, {0: live})
+    assert client.execution_state().execution_state == "scanning"  # never stopped
+    stream.wait_for_geometry(0, live, timeout_s=5.0)
+    client.stop()
+    # a non-interactive template: make the real-time one non-interactive for this test (in-process)
+    with sim.state.lock:
+        sim.state.templates[rt.id].is_interactive = False
+    client.start(rt.id)
+    client.wait_for_execution_state(("scanning",), 5.0)
+    moved = SlicePose.from_normal([0.0, -5.0, 14.0], [0.0, 0.2, 1.0]).normalized_for_access_i()
+    client.move_slices(rt.id, {1: moved})
+    st = client.wait_for_execution_state(("scanning",), 5.0)
+    assert st.running_template_id == rt.id
+    stream.wait_for_geometry(1, moved, timeout_s=5.0)

@@ -469,6 +469,23 @@ class AccessIClient:
         self.close_template(save_changes=True)
         return applied
 
+    def move_slices(self, template_id: str, poses: dict[int, SlicePose], *, allow_side_effects: bool = True,
+                    restart: bool = True) -> dict[int, SlicePose]:
+        """Put slice groups at ``poses`` the way the contract allows: live while an interactive template
+        runs; otherwise stop → wait until idle → open → set → close → start again (``restart``).
+        Returns the echoed poses; confirm from the frames with ``ImageStream.wait_for_geometry``."""
+        st = self.execution_state()
+        if st.running_template_id is not None and st.running_is_interactive:
+            return {i: self.set_slice_pose(i, p, allow_side_effects) for i, p in poses.items()}
+        was_running = st.running_template_id is not None
+        if was_running:
+            self.stop()
+            self.wait_for_execution_state(("idle",), self.start_stop_timeout_s)
+        applied = self.configure_template(template_id, poses, allow_side_effects=allow_side_effects)
+        if was_running and restart:
+            self.start(template_id)
+        return applied
+
     def acquire_volume(self, template_id: str, stream: ImageStream, timeout_s: float = 120.0) -> Volume:
         """Run a 3D template and assemble its slices into a ``Volume`` (stray 2D frames are skipped)."""
         assembler = VolumeAssembler()
