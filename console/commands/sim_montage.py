@@ -29,6 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="docs/images/montage.png", help="PNG to write (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="phantom, simulator and noise seed")
     p.add_argument("--labels", action="store_true", help="also outline the artifact label in red")
+    p.add_argument("--physics-out", default=None, metavar="PNG",
+                   help="also write the validation figure: cross-sections in uniform tissue (physics.md's check)")
     p.add_argument("--tip", type=float, nargs=3, default=(10.0, -15.0, 5.0), metavar=("X", "Y", "Z"),
                    help="needle tip in patient LPS mm (default: the default lesion's centre)")
 
@@ -116,6 +118,38 @@ def build(seed: int, labels: bool, tip: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.vstack(rows_raw), np.vstack(rows_over)
 
 
+def build_physics() -> np.ndarray:
+    """Cross-sections of 14G/18G needles at θ = 90/45/20/0° at 1.5 and 3 T in uniform fibroglandular tissue
+    (bSSFP TR 4 ms, α 60°, 1000 Hz/px, 1 mm pixels, no noise), each labelled with the diameter of its
+    < 50 % region: the figure behind the artifact-size table in docs/mrsim.md."""
+    import cv2
+
+    tiles_rows = []
+    prm = SequenceParams.bssfp_2d(TR_ms=4.0, TE_ms=2.0, flip_deg=60.0, bandwidth_hz_per_px=1000.0, noise_sigma=0.0)
+    for b0 in (1.5, 3.0):
+        sim = MRSimulator(Phantom.uniform(), field_strength_T=b0, b0_inhomogeneity_hz=0.0, coil_shading=False)
+        for gauge in (14, 18):
+            row = []
+            for theta in (90.0, 45.0, 20.0, 0.0):
+                t = math.radians(theta)
+                d = np.array([-math.sin(t), 0.0, -math.cos(t)])
+                n = Needle(tip_patient=60.0 * d, direction_patient=d, gauge=gauge)
+                pose = SlicePose.from_normal((0.0, 0.0, 0.0), d, read_hint=(0.0, 1.0, 0.0))
+                res = sim.slice(pose, n, params=prm, shape=(48, 48), spacing=(1.0, 1.0))
+                dia = 2.0 * math.sqrt(float(res.artifact_mask.sum()) / math.pi)
+                img = res.noise_free[8:40, 8:40]
+                g = cv2.resize(_to_u8(img, 1.6 * float(np.median(res.noise_free))), (192, 192),
+                               interpolation=cv2.INTER_NEAREST)
+                tile = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+                cv2.putText(tile, f"{gauge}G {b0:g}T {theta:g}deg", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                            (0, 220, 255), 1, cv2.LINE_AA)
+                cv2.putText(tile, f"<50%: {dia:.1f} mm", (4, 186), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 220, 255), 1,
+                            cv2.LINE_AA)
+                row.append(tile)
+            tiles_rows.append(np.hstack(row))
+    return np.vstack(tiles_rows)
+
+
 def main(args: argparse.Namespace) -> int:
     import cv2
 
@@ -130,4 +164,11 @@ def main(args: argparse.Namespace) -> int:
         print(f"sim montage: could not write {out}", file=sys.stderr)
         return 1
     print(f"wrote {out} and {raw_path} ({over.shape[1]}x{over.shape[0]} px, {len(ROWS)}x{2 * len(ANGLES_DEG)} tiles)")
+    if args.physics_out:
+        phys = Path(args.physics_out)
+        phys.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(phys), build_physics()):
+            print(f"sim montage: could not write {phys}", file=sys.stderr)
+            return 1
+        print(f"wrote {phys}")
     return 0

@@ -217,6 +217,17 @@ class Phantom:
         half = 0.5 * self.fov_mm
         return self.fov_center_patient - half, self.fov_center_patient + half
 
+    def tissue_boxes(self) -> list[tuple[FloatArray, FloatArray]]:
+        """Axis-aligned boxes (lower, upper corner; patient mm) outside which there is only air."""
+        if self.uniform_tissue is not None:
+            return [self.fov]
+        c, ax = self.breast_center_patient, self.semi_axes_mm
+        lo_fov, hi_fov = self.fov
+        breast = (c - ax - 1.0, np.array([c[0] + ax[0], self.base_y_mm, c[2] + ax[2]]) + 1.0)
+        muscle = (np.array([lo_fov[0], self.base_y_mm - 1.0, lo_fov[2]]),
+                  np.array([hi_fov[0], self.base_y_mm + self.chest_wall_mm + 1.0, hi_fov[2]]))
+        return [breast, muscle]
+
     def in_fov(self, points_patient: ArrayLike) -> np.ndarray:
         P, shape = _points(points_patient)
         lo, hi = self.fov

@@ -582,8 +582,16 @@ class MRSimulator:
                 sel = flat[edge_vox & (cls[flat] == 0)]
                 cls[sel] = 4
             patterns[4] = (3, 3, 3)
-        # coarse voxels: one sample at the centre, linear splat along the readout (i)
-        coarse = np.flatnonzero(cls == 0)
+        # coarse voxels: one sample at the centre, linear splat along the readout (i); only where tissue can be
+        cand = np.zeros((nk, nj, ni), dtype=bool)
+        boxes = list(self.phantom.tissue_boxes())
+        if fids is not None:
+            boxes += [(c - fid_r - 1.0, c + fid_r + 1.0) for c in fids]
+        for blo_p, bhi_p in boxes:
+            i0, j0, k0 = np.clip(np.floor((blo_p - origin) / spacing_mm).astype(int), 0, n_ijk)
+            i1, j1, k1 = np.clip(np.ceil((bhi_p - origin) / spacing_mm).astype(int) + 1, 0, n_ijk)
+            cand[k0:k1, j0:j1, i0:i1] = True
+        coarse = np.flatnonzero(cand.ravel() & (cls == 0))
         self._accumulate_volume(coarse, (1, 1, 1), ni, nj, spacing_mm, origin, needle, fids, fid_r, params,
                                 acc_re, acc_im, chunk=600_000)
         for c, counts in patterns.items():
