@@ -128,3 +128,22 @@ def test_fiducial_sphere_centroid_in_the_volume_is_sub_voxel_accurate() -> None:
         cen_ijk = np.array([(w * ii).sum(), (w * jj).sum(), (w * kk).sum()]) / w.sum()
         cen = (vol.T_patient_voxel @ np.r_[cen_ijk, 1.0])[:3]
         assert np.linalg.norm(cen - c) < 0.4
+
+
+def test_fiducial_appears_as_a_bright_disc_in_a_slice_through_it(sim: MRSimulator) -> None:
+    c = np.array([100.0, -60.0, 12.0])
+    pose = SlicePose.from_normal(c, (0.0, 0.0, 1.0), read_hint=(0.0, 1.0, 0.0))
+    res = sim.slice(pose, None, fiducials_patient=[c], params=QUIET)
+    T = res.T_patient_pixel
+    u, v = np.linalg.solve(T, np.r_[c, 1.0])[:2]
+    # markers sit in the air beside the breast: look in a window around the expected position
+    iu, iv = round(float(u)), round(float(v))
+    win = res.image[iv - 10:iv + 11, iu - 10:iu + 11]
+    bright = win > 0.5 * float(win.max())
+    assert float(win.max()) > 500.0  # as bright as fat, far above the air around it
+    vs, us = np.nonzero(bright)
+    assert math.hypot(us.mean() + iu - 10 - u, vs.mean() + iv - 10 - v) < 0.3
+    # a 4 mm sphere cut through its centre by a 5 mm slab: a disc of roughly 3–4 mm radius
+    radius_mm = math.sqrt(bright.sum() / math.pi) * 1.5
+    assert 2.5 < radius_mm < 4.5
+    assert res.truth is None and not res.artifact_mask.any()
