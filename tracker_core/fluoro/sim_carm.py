@@ -71,30 +71,40 @@ class Phantom:
 
 
 def _ellipsoid_chords(o: FloatArray, d: FloatArray, e: Ellipsoid) -> FloatArray:
+    """Chord lengths (mm) of rays ``o + t·d`` through an ellipsoid; ``d`` is (3, N), unit columns."""
     A = np.asarray(e.R).T / np.asarray(e.semi_axes_mm)[:, None]  # patient → unit-sphere coordinates
     o2 = A @ (o - e.center)
-    d2 = d @ A.T
-    a = np.einsum("ij,ij->i", d2, d2)
-    b = 2.0 * (d2 @ o2)
+    d2 = A @ d  # (3, N): a 3×3 by 3×N product, component-wise below (no per-ray matmul)
+    a = d2[0] * d2[0] + d2[1] * d2[1] + d2[2] * d2[2]
+    b = 2.0 * (o2[0] * d2[0] + o2[1] * d2[1] + o2[2] * d2[2])
     c = float(o2 @ o2) - 1.0
     disc = b * b - 4.0 * a * c
-    out = np.zeros(len(d))
-    ok = disc > 0
-    out[ok] = np.sqrt(disc[ok]) / a[ok]
-    return out
+    np.maximum(disc, 0.0, out=disc)
+    return np.asarray(np.sqrt(disc) / a, dtype=np.float64)
 
 
 def _box_chords(o: FloatArray, d: FloatArray, b: Box) -> FloatArray:
+    """Chord lengths (mm) of rays ``o + t·d`` through a box (slab method); ``d`` is (3, N), unit columns."""
     Rt = np.asarray(b.R).T
     o2 = Rt @ (o - b.center)
-    d2 = d @ Rt.T
-    h = np.asarray(b.half_extents_mm)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        inv = 1.0 / d2
-        t1 = (-h - o2) * inv
-        t2 = (h - o2) * inv
-    tmin = np.nanmax(np.minimum(t1, t2), axis=1)
-    tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+    d2 = Rt @ d
+    h = np.asarray(b.half_extents_mm, dtype=np.float64)
+    n = d.shape[1]
+    tmin = np.full(n, -np.inf)
+    tmax = np.full(n, np.inf)
+    for k in range(3):
+        dk = d2[k]
+        small = np.abs(dk) < 1e-12
+        inv = 1.0 / np.where(small, 1e-12, dk)
+        t1 = (-h[k] - o2[k]) * inv
+        t2 = (h[k] - o2[k]) * inv
+        lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+        if small.any():  # parallel to this slab: inside it for all t, or never
+            inside = abs(o2[k]) <= h[k]
+            lo[small] = -np.inf if inside else np.inf
+            hi[small] = np.inf if inside else -np.inf
+        np.maximum(tmin, lo, out=tmin)
+        np.minimum(tmax, hi, out=tmax)
     return np.clip(tmax - tmin, 0.0, None)
 
 
@@ -116,16 +126,28 @@ def _pixel_bbox(
     return (v0, v1, u0, u1)
 
 
+def _pixel_directions(view: CArmProjection) -> tuple[FloatArray, FloatArray]:
+    """Source (3,) and unit ray directions ``(3, rows, columns)`` to every pixel centre, patient frame.
+
+    Built separably (column term + row term + central ray) so no per-pixel matrix product is needed.
+    """
+    K, R = view.K, view.T_camera_patient[:3, :3]
+    a = (np.arange(view.columns) - K[0, 2]) / K[0, 0]
+    b = (np.arange(view.rows) - K[1, 2]) / K[1, 1]
+    dirs = np.empty((3, view.rows, view.columns))
+    for k in range(3):  # patient component k of R^T (a, b, 1) = a·R[0,k] + b·R[1,k] + R[2,k]
+        dirs[k] = b[:, None] * R[1, k] + (a[None, :] * R[0, k] + R[2, k])
+    dirs /= np.sqrt(dirs[0] ** 2 + dirs[1] ** 2 + dirs[2] ** 2)
+    return view.source_patient, dirs
+
+
 def render_line_integrals(view: CArmProjection, phantom: Phantom, supersample: int = 3) -> FloatArray:
     """∫μ dl for every pixel of ``view`` (``[row, column]``), dimensionless.
 
     Each primitive is evaluated only over the pixel rectangle its bounding box projects to.
     """
     H, W = view.rows, view.columns
-    vv, uu = np.mgrid[0:H, 0:W]
-    px = np.column_stack([uu.ravel(), vv.ravel()]).astype(np.float64)
-    S, dirs_flat = view.rays(px)
-    dirs = dirs_flat.reshape(H, W, 3)
+    S, dirs = _pixel_directions(view)
     img = np.zeros((H, W))
     prims: list[tuple[Ellipsoid | Box, FloatArray]] = [
         (e, np.asarray(e.semi_axes_mm, float)) for e in phantom.ellipsoids
@@ -136,7 +158,7 @@ def render_line_integrals(view: CArmProjection, phantom: Phantom, supersample: i
         if bb is None:
             continue
         v0, v1, u0, u1 = bb
-        d = dirs[v0 : v1 + 1, u0 : u1 + 1].reshape(-1, 3)
+        d = dirs[:, v0 : v1 + 1, u0 : u1 + 1].reshape(3, -1)
         chords = _ellipsoid_chords(S, d, prim) if isinstance(prim, Ellipsoid) else _box_chords(S, d, prim)
         img[v0 : v1 + 1, u0 : u1 + 1] += prim.mu_per_mm * chords.reshape(v1 - v0 + 1, u1 - u0 + 1)
     for s in phantom.spheres:
