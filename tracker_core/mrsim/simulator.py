@@ -163,6 +163,16 @@ def _needle_pattern(level: int, ext: float, e: np.ndarray, col_sp: float, row_sp
 _EXT_BINS = (0.3, 1.0, 2.0, 3.5)
 
 
+class _ByPixel:
+    """A per-pixel map seen per sample: ``m[i]`` is the value at sample ``i``'s pixel (``ns`` per pixel)."""
+
+    def __init__(self, per_pixel: np.ndarray, pixels: np.ndarray, ns: int) -> None:
+        self.per_pixel, self.pixels, self.ns = per_pixel, pixels, ns
+
+    def __getitem__(self, sample_idx: np.ndarray) -> np.ndarray:
+        return np.asarray(self.per_pixel[self.pixels[sample_idx // self.ns]])
+
+
 def _slice_profile(z: np.ndarray, half: float, edge: float) -> np.ndarray:
     """Excitation profile through the slice: a smoothed rect of width 2·half (its integral is 2·half)."""
     return np.asarray(0.5 * (np.tanh((z + half) / edge) - np.tanh((z - half) / edge)))
@@ -252,7 +262,8 @@ class MRSimulator:
                           * needle.field_relative(points_patient, self.b0_dir_patient))
 
     # ------------------------------------------------------------------ sample evaluation
-    def _spins(self, P: np.ndarray, bg_hz: np.ndarray | None, coil: np.ndarray | None, needle: Needle | None,
+    def _spins(self, P: np.ndarray, bg_hz: np.ndarray | _ByPixel | None, coil: np.ndarray | _ByPixel | None,
+               needle: Needle | None,
                fiducials: np.ndarray | None, fid_r: float, params: SequenceParams, needle_field: bool = True
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Spins at sample points ``P`` (N, 3) with the smooth maps ``bg_hz`` and ``coil`` given per sample
@@ -281,7 +292,7 @@ class MRSimulator:
         fa = f_amp[tissue]
         Pt = P[tissue]
         df = (self.background_offresonance_hz(Pt) if bg_hz is None else bg_hz[tissue]).astype(np.float32)
-        coil_t = self.coil_sensitivity(Pt) if coil is None else coil[tissue]
+        coil_t = self.coil_sensitivity(Pt) if coil is None else np.asarray(coil[tissue])
         if needle is not None:
             fr, ins = needle.field_and_inside(Pt, self.b0_dir_patient, hub_cutoff_mm=100.0)
             if needle_field:
@@ -431,35 +442,38 @@ class MRSimulator:
         """Add the spins of pixels ``pix`` sampled with ``pat`` into the complex image accumulators."""
         ns = pat.du.size
         per = max(1, chunk // ns)
+        # offsets of the pattern's samples from their pixel centre, patient mm
+        off = ((pat.du * col_sp)[:, None] * R[0] + (pat.dv * row_sp)[:, None] * R[1] + pat.w[:, None] * R[2])
         for s0 in range(0, pix.size, per):
             p = pix[s0:s0 + per]
             pv_i = (p // cols).astype(np.float64)
             pu_i = (p % cols).astype(np.float64)
-            su = (pu_i[:, None] + pat.du[None, :]).ravel()
-            sv = (pv_i[:, None] + pat.dv[None, :]).ravel()
-            sw = np.broadcast_to(pat.w[None, :], (p.size, ns)).ravel()
-            P = (origin[None, :] + (su * col_sp)[:, None] * R[0][None, :] + (sv * row_sp)[:, None] * R[1][None, :]
-                 + sw[:, None] * R[2][None, :])
-            owner = np.repeat(p, ns)
-            idx, sig, df, metal = self._spins(P, maps[0][owner], maps[1][owner], needle, fids, fid_r, params)
+            centre = origin + (pu_i * col_sp)[:, None] * R[0] + (pv_i * row_sp)[:, None] * R[1]
+            P = (centre[:, None, :] + off[None, :, :]).reshape(-1, 3)
+
+            idx, sig, df, metal = self._spins(P, _ByPixel(maps[0], p, ns), _ByPixel(maps[1], p, ns), needle, fids,
+                                              fid_r, params)
             if metal.any():
-                metal_px += np.bincount(owner[metal], minlength=metal_px.size) / ns
+                metal_px += np.bincount(p[np.flatnonzero(metal) // ns], minlength=metal_px.size) / ns
             if idx.size == 0:
                 continue
+            owner_i, k = np.divmod(idx, ns)
+            sw_idx = pat.w[k]
+            sv_idx = pv_i[owner_i] + pat.dv[k]
             shift = params.readout_sign * df / params.bandwidth_hz_per_px
             s_re = sig.real.astype(np.float64)
             s_im = sig.imag.astype(np.float64)
             wgt = pat.weight
             if pat.profile:
-                w_eff = sw[idx] + df * (thk / params.rf_bandwidth_hz)
+                w_eff = sw_idx + df * (thk / params.rf_bandwidth_hz)
                 prof = _slice_profile(w_eff, half, edge) * wgt
                 s_re *= prof
                 s_im *= prof
             else:
                 s_re *= wgt
                 s_im *= wgt
-            u_idx = owner[idx] % cols
-            v_new = sv[idx] + shift
+            u_idx = p[owner_i] % cols
+            v_new = sv_idx + shift
             if pat.nearest:
                 v_idx = np.floor(v_new + 0.5).astype(np.int64)
                 ok = (v_idx >= 0) & (v_idx < rows)
