@@ -218,6 +218,7 @@ def test_move_slices_live_when_interactive_and_by_stop_set_start_otherwise(clien
                                                                            sim: SimulatedScanner) -> None:
     stream, rt, _ = _start_realtime(client)
     live = SlicePose.from_normal([0.0, 5.0, -8.0], [0.0, 0.0, 1.0]).normalized_for_access_i()
+    client.wait_for_execution_state(("scanning",), 5.0)
     client.move_slices(rt.id, {0: live})
     assert client.execution_state().execution_state == "scanning"  # never stopped
     stream.wait_for_geometry(0, live, timeout_s=5.0)
