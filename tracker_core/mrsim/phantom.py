@@ -102,7 +102,8 @@ def _gland_grid(seed: int, shape_kji: tuple[int, int, int], origin: tuple[float,
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7E47]))
     h = TEXTURE_SPACING_MM
     noise = rng.standard_normal(shape_kji).astype(np.float32)
-    coarse = _unit_std(ndimage.gaussian_filter(noise, sigma=(5.0 / h, 10.0 / h, 5.0 / h), mode="reflect"))
+    # sigma per array axis (z, y, x): longer along y
+    coarse = _unit_std(ndimage.gaussian_filter(noise, sigma=(5.0 / h, 10.0 / h, 5.0 / h), mode="reflect", truncate=3.0))
     fine = _unit_std(ndimage.gaussian_filter(noise, sigma=(1.2 / h, 2.4 / h, 1.2 / h), mode="reflect"))
     noise2 = rng.standard_normal(shape_kji).astype(np.float32)
     band = _unit_std(ndimage.gaussian_filter(noise2, sigma=2.5 / h, mode="reflect")
