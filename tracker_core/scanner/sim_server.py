@@ -148,6 +148,7 @@ class SimulatedScanner:
                 asyncio.run_coroutine_threadsafe(self._close_all(1001), loop).result(timeout=2.0)
             for s in self._servers:
                 s.should_exit = True
+                s.force_exit = True  # a simulator: do not wait for idle keep-alive clients
             self._thread.join(timeout=10.0)
         self._thread = None
         for s in self._socks:
