@@ -239,3 +239,17 @@ def test_shaped_tips_use_the_dipole_model_and_bad_tip_options_are_refused() -> N
         Needle((0, 0, 0), (0, 0, 1), tip_shape="round")
     with pytest.raises(NeedleError, match="tip_model"):
         Needle((0, 0, 0), (0, 0, 1), tip_model="fem")
+
+
+def test_gre_void_grows_with_echo_time() -> None:
+    """Spoiled GRE: intravoxel dephasing exp(i2πΔf·TE), so the void radius grows like TE^(1/3)."""
+    sim = MRSimulator(Phantom.uniform(), b0_inhomogeneity_hz=0.0, coil_shading=False)
+    n = needle_at_angle(90.0, gauge=18)
+    pose = SlicePose.from_normal((0.0, 0.0, 0.0), n.direction_patient, read_hint=(0.0, 1.0, 0.0))
+    sizes = []
+    for te in (3.0, 12.0):
+        prm = SequenceParams.gre_2d(TE_ms=te, TR_ms=20.0, bandwidth_hz_per_px=2000.0, noise_sigma=0.0)
+        res = sim.slice(pose, n, params=prm, shape=(64, 64), spacing=(1.0, 1.0))
+        sizes.append(2.0 * math.sqrt(float(res.artifact_mask.sum()) / math.pi))
+    assert sizes[1] > 1.2 * sizes[0] > 0
+    assert sizes[1] / sizes[0] == pytest.approx(4.0 ** (1 / 3), rel=0.35)
