@@ -39,9 +39,13 @@ def set_value(handle: Any, value: Any) -> None:
 
 
 def on_request(button: viser.GuiButtonHandle, ctx: PanelContext, make: Callable[[], Request]) -> None:
-    """Clicking ``button`` submits ``make()`` for the clicking browser."""
+    """Clicking ``button`` submits ``make()`` for the clicking browser.
 
-    def cb(event: Any) -> None:
+    The callback is ``async`` so that viser runs it on its event loop at once instead of queueing it in
+    its thread pool: submitting is a non-blocking queue put, and the browser sees the reaction sooner.
+    """
+
+    async def cb(event: Any) -> None:
         ctx.submit(make(), event.client)
 
     button.on_click(cb)

@@ -60,10 +60,13 @@ class TrackingPanel:
         self._frames_key: object = None
 
     def _sender(self, button: viser.GuiButtonHandle, make: Any) -> Any:
-        def cb(event: Any) -> None:
+        async def cb(event: Any) -> None:  # on viser's event loop: a queue put and one message, no blocking
+            t_ms = 1000.0 * time.time()
             if self.ctx.submit(make(), event.client):
-                # immediate acknowledgement in the browser, before the worker answers
-                self.ack.content = (f"<div id='ui-ack' data-ack='{esc(button.label)}' style='font-size:11px;"
+                # immediate acknowledgement in the browser, before the worker answers (data-t-server: when
+                # the server got the click, unix ms, so a test can split the round trip)
+                self.ack.content = (f"<div id='ui-ack' data-ack='{esc(button.label)}' data-t-server='{t_ms:.1f}' "
+                                    f"style='font-size:11px;"
                                     f"color:#8b949e'>{esc(button.label)} requested {_clock(time.time())}</div>")
         return cb
 

@@ -54,7 +54,16 @@ from console.worker.requests import (
 
 from .control import ControlArbiter
 from .model import GROUP_NAMES, ConsoleModel, Snapshot, kinematic_needle
-from .mpr import PLANES, PlaneImage, crop_to_tissue, extract_plane, intensity_window, n_slices, slice_index_of
+from .mpr import (
+    PLANES,
+    PlaneImage,
+    crop_to_tissue,
+    display_oriented,
+    extract_plane,
+    intensity_window,
+    n_slices,
+    slice_index_of,
+)
 from .overlays import SliceMarks, display_scale, render_slice
 from .scene import ConsoleScene
 from .selection import Selection
@@ -126,6 +135,8 @@ class ConsoleApp:
         self.display_volume: Any = None
         """The pre-op volume cropped to the tissue (what the planes and surfaces show)."""
         self._scene_keys: dict[str, object] = {}
+        self._preop_auto_hidden = False
+        self._refresh_lock = threading.Lock()
         self.refreshes = 0
         """UI refresh iterations done (for tests and the benchmark)."""
 
@@ -373,12 +384,22 @@ class ConsoleApp:
                 log.exception("console refresh failed")
 
     def refresh(self) -> None:
-        """Push the model's current state to the browsers (the UI thread calls this at ≤ 5 Hz)."""
+        """Push the model's current state to the browsers (the UI thread calls this at ≤ 5 Hz; callable
+        from any thread, one refresh at a time)."""
+        with self._refresh_lock:
+            self._refresh()
+
+    def _refresh(self) -> None:
         s = self.model.snapshot()
         self._notices()
         for p in self._panels:
             p.update(s)
         self.display_panel.update_measure()
+        if s.state is State.TRACKING and not self._preop_auto_hidden:
+            # once tracking runs, the live slices at their true pose matter more than the pre-op planes
+            # (which would hide them); the operator can show them again under View → Layers
+            self._preop_auto_hidden = True
+            set_value(self.display_panel.layers["preop"], False)
         if s.volume is not None and s.volume_version != self._volume_version:
             self._volume_version = s.volume_version
             self._new_volume(s)
@@ -465,6 +486,9 @@ class ConsoleApp:
             w, lv = view.wl()
             view.image.image = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks,
                                             scale=display_scale(pi.shape[1]))
+            if not show3d and self.scene.plane_geometry(f"/preop/{plane}") is not None:
+                self.scene.set_plane_visible(f"/preop/{plane}", False)  # hidden: do not re-send its texture
+                continue
             rgb3d = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks, scale=2,
                                  annotate=False)
             self.scene.show_plane(f"/preop/{plane}", rgb3d, pi.T_patient_pixel, pi.shape, pickable=True,
@@ -488,15 +512,16 @@ class ConsoleApp:
             if self._render_key.get(key_name) == key:
                 continue
             self._render_key[key_name] = key
+            T = np.asarray(f.T_patient_pixel, dtype=np.float64)
+            img, T, masks = display_oriented(img, T, _mask_list(f.masks, img.shape))
             marks = self._marks(s)
-            marks.masks = f.masks
+            marks.masks = masks
             lat = 1000.0 * (f.received_at_s - f.acquired_at_s)
             marks.title = GROUP_NAMES.get(g, f"group {g}")
             marks.top_right = time.strftime("%H:%M:%S", time.localtime(f.acquired_at_s))
             conf = "" if s.estimate is None else f" · conf {s.estimate.confidence:.2f}"
             marks.bottom_left = f"latency {lat:.0f} ms{conf}"
             w, lv = view.wl()
-            T = np.asarray(f.T_patient_pixel, dtype=np.float64)
             view.image.image = render_slice(img, T, window=w, level=lv, marks=marks,
                                             scale=display_scale(int(img.shape[1])))
             rgb3d = render_slice(img, T, window=w, level=lv, marks=marks, scale=2, annotate=False)
@@ -556,6 +581,20 @@ class ConsoleApp:
             for g in range(3):
                 sc.set_plane_visible(f"/live/slice{g}", d.show("live"))
                 sc.set_visible(f"/live/slice{g}_frame", d.show("live"))
+
+
+def _mask_list(masks: Any, shape: tuple[int, ...]) -> list[np.ndarray]:
+    """A frame's masks as a list of bool arrays of the image's shape (others dropped)."""
+    if masks is None:
+        return []
+    items = list(masks) if isinstance(masks, list | tuple) or (isinstance(masks, np.ndarray) and masks.ndim == 3) \
+        else [masks]
+    out = []
+    for m in items:
+        a = np.asarray(getattr(m, "mask", m))
+        if a.shape == tuple(shape):
+            out.append(a.astype(bool))
+    return out
 
 
 _SHORTCUTS_HTML = (

@@ -143,3 +143,39 @@ def intensity_window(volume_or_image: np.ndarray) -> tuple[float, float]:
     if hi <= lo:
         hi = lo + 1.0
     return (hi - lo, 0.5 * (hi + lo))
+
+
+def display_oriented(image: np.ndarray, T_patient_pixel: np.ndarray, masks: list[np.ndarray] | None = None
+                     ) -> tuple[np.ndarray, FloatArray, list[np.ndarray]]:
+    """An oblique slice flipped / transposed for display: rows run toward the feet (or, for a near-axial
+    slice, toward posterior) and columns toward the patient's left (or posterior for a near-sagittal one),
+    as far as the slice allows. Returns the image, its updated ``T_patient_pixel`` and the masks (same
+    flips). The pixels and their patient positions are unchanged; only the grid is relabelled."""
+    T = np.asarray(T_patient_pixel, dtype=np.float64)
+    n = T[:3, 2] / np.linalg.norm(T[:3, 2])
+    down = np.array([0.0, 1.0, 0.0]) if abs(n[2]) > 0.7 else np.array([0.0, 0.0, -1.0])
+    right = np.array([0.0, 1.0, 0.0]) if abs(n[0]) > 0.7 else np.array([1.0, 0.0, 0.0])
+    img = np.asarray(image)
+    ms = [np.asarray(m) for m in (masks or [])]
+    col, row = T[:3, 0].copy(), T[:3, 1].copy()
+    origin = T[:3, 3].copy()
+
+    def score(c: np.ndarray, r: np.ndarray) -> float:
+        return float(c @ right / np.linalg.norm(c) + r @ down / np.linalg.norm(r))
+
+    if score(row, col) > score(col, row):  # transposing puts a better axis along the columns
+        img, ms = img.T, [m.T for m in ms]
+        col, row = row, col
+    if float(col @ right) < 0:
+        img, ms = img[:, ::-1], [m[:, ::-1] for m in ms]
+        origin = origin + (img.shape[1] - 1) * col
+        col = -col
+    if float(row @ down) < 0:
+        img, ms = img[::-1, :], [m[::-1, :] for m in ms]
+        origin = origin + (img.shape[0] - 1) * row
+        row = -row
+    normal = np.cross(col, row)
+    normal /= np.linalg.norm(normal)
+    Tp = np.eye(4)
+    Tp[:3, 0], Tp[:3, 1], Tp[:3, 2], Tp[:3, 3] = col, row, normal, origin
+    return np.ascontiguousarray(img), Tp, [np.ascontiguousarray(m) for m in ms]

@@ -28,6 +28,8 @@ ORANGE: RGB = (255, 150, 40)
 
 #: Points farther than this from the plane (mm) are drawn hollow, with their distance.
 IN_PLANE_MM = 2.5
+#: Points farther than this from the plane (mm) are not drawn at all (they would only clutter the slice).
+NEARBY_MM = 15.0
 
 _LETTERS = (("R", "L"), ("A", "P"), ("F", "H"))  # (negative, positive) along LPS x, y, z
 
@@ -205,11 +207,13 @@ def render_slice(image: np.ndarray, T_patient_pixel: np.ndarray, *, window: floa
                 cv2.drawMarker(out, cx, RED, cv2.MARKER_CROSS, 12, 1, cv2.LINE_AA)
     if m.entry is not None:
         xy, dw = view.project(m.entry)
-        _point(out, xy, dw, RED, "entry" if annotate else None)
+        if abs(dw) <= NEARBY_MM:
+            _point(out, xy, dw, RED, "entry" if annotate else None)
     if m.tip is not None:
         xy, dw = view.project(m.tip)
-        _point(out, xy, dw, YELLOW, "tip" if annotate else None)
-    if m.target is not None:
+        if abs(dw) <= NEARBY_MM:
+            _point(out, xy, dw, YELLOW, "tip" if annotate else None)
+    if m.target is not None and abs(view.project(m.target)[1]) <= NEARBY_MM:
         xy, dw = view.project(m.target)
         size = 16 if abs(dw) <= IN_PLANE_MM else 10
         cv2.drawMarker(out, xy, ORANGE, cv2.MARKER_TILTED_CROSS if abs(dw) > IN_PLANE_MM else cv2.MARKER_CROSS,

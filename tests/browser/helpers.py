@@ -61,19 +61,31 @@ def screen_point(app: Any, page: Any, p_patient: np.ndarray, timeout_s: float = 
     return box["x"] + x * box["width"], box["y"] + y * box["height"]
 
 
-_TIMED_CLICK_JS = """([name, selector]) => new Promise((resolve, reject) => {
+_TIMED_CLICK_JS = """([name, selectors]) => new Promise((resolve, reject) => {
   const button = [...document.querySelectorAll('button')].find(b => b.innerText.trim() === name && !b.disabled);
   if (!button) { reject(new Error('no enabled button ' + name)); return; }
-  const t0 = performance.now();
-  const done = () => { if (document.querySelector(selector)) { obs.disconnect(); resolve(performance.now() - t0); } };
+  const t0 = Date.now();
+  const out = {};
+  const done = () => {
+    for (const sel of selectors) {
+      if (out[sel] !== undefined) continue;
+      const el = document.querySelector(sel);
+      if (!el) continue;
+      const ts = el.getAttribute('data-t-server');
+      out[sel] = {total_ms: Date.now() - t0, to_server_ms: ts === null ? null : parseFloat(ts) - t0};
+    }
+    if (Object.keys(out).length === selectors.length) { obs.disconnect(); resolve(out); }
+  };
   const obs = new MutationObserver(done);
   obs.observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true});
   button.click();
-  setTimeout(() => { obs.disconnect(); reject(new Error('timeout waiting for ' + selector)); }, 30000);
+  setTimeout(() => { obs.disconnect(); reject(new Error('timeout waiting for ' + selectors)); }, 30000);
 })"""
 
 
-def timed_click(page: Any, name: str, selector: str) -> float:
-    """Click button ``name`` inside the page and return the ms until ``selector`` matches (measured by the
-    browser's clock, so Playwright's own overhead is not counted)."""
-    return float(page.evaluate(_TIMED_CLICK_JS, [name, selector]))
+def timed_click(page: Any, name: str, *selectors: str) -> dict[str, dict[str, float | None]]:
+    """Click button ``name`` inside the page; per selector, ``total_ms`` until it matches (browser clock, so
+    Playwright's own overhead is not counted) and, when the element carries ``data-t-server`` (the server's
+    unix ms at the click; same machine, same clock), ``to_server_ms`` from the click to the server."""
+    out: dict[str, dict[str, float | None]] = page.evaluate(_TIMED_CLICK_JS, [name, list(selectors)])
+    return out

@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
 
 @pytest.fixture()
 def console() -> Iterator[tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]]:
-    double = ProcedureDouble(seed=0, slice_shape=(80, 80), slice_spacing=(1.6, 1.6), advance_mm=8.0)
+    double = ProcedureDouble(seed=0, slice_shape=(80, 80), slice_spacing=(1.6, 1.6), advance_mm=5.0)
     worker = ProcedureWorker(double).start()
     app = ConsoleApp(worker).start()
     try:
@@ -110,16 +110,16 @@ def test_guided_flow_to_target(browser: Any, console: tuple[ConsoleApp, Procedur
     page.get_by_text(re.compile(r"acq \d\d:\d\d:\d\d\.\d{3} · latency \d+ ms")).first.wait_for()
 
     # responsiveness while tracking runs: button → acknowledgement in the page, and → the new state
-    t_ack_ms = timed_click(page, "Pause", "#ui-ack[data-ack='Pause']")
-    wait_state(page, "paused", 30)
-    t_state_ms = timed_click(page, "Resume tracking", "#worker-state[data-state='tracking']")
-    t_pause_state_ms = timed_click(page, "Pause", "#worker-state[data-state='paused']")
+    # (the page renders its 3D view in software, SwiftShader, on the same loaded cores: that is in the numbers)
+    paused = timed_click(page, "Pause", "#ui-ack[data-ack='Pause']", "#worker-state[data-state='paused']")
     _shot(page, artifacts, "06-tracking-paused")
+    resumed = timed_click(page, "Resume tracking", "#ui-ack[data-ack='Resume tracking']",
+                          "#worker-state[data-state='tracking']")
     (artifacts / "responsiveness.json").write_text(json.dumps(
-        {"pause_ack_ms": t_ack_ms, "resume_state_ms": t_state_ms, "pause_state_ms": t_pause_state_ms,
-         "note": "button click to DOM change, browser clock, while tracking runs"}))
+        {"pause": paused, "resume": resumed,
+         "note": "button click to DOM change (ms, browser clock) while tracking runs; to_server_ms: click to the "
+                 "server's callback"}, indent=1))
 
-    click_button(page, "Resume tracking")
     wait_state(page, "target_reached", 150)
     assert worker.state is State.TARGET_REACHED
     page.get_by_text("outcome").wait_for(timeout=10_000)

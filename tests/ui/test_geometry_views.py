@@ -109,3 +109,28 @@ def test_window_level_and_overlay_colours() -> None:
     assert r > 200 and g_ > 180 and b < 80  # tip yellow
     with pytest.raises(ValueError, match="2D image"):
         render_slice(np.zeros((4, 4, 3)), T, window=1.0, level=0.0)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_live_slices_are_flipped_for_display_without_moving_pixels(seed: int) -> None:
+    from console.ui.mpr import display_oriented
+    from tracker_core.geometry import SlicePose
+
+    rng = np.random.default_rng(seed)
+    n = rng.normal(size=3)
+    pose = SlicePose.from_normal(rng.normal(size=3) * 20, n / np.linalg.norm(n))
+    T = pose.T_patient_pixel((5, 7), (1.5, 2.0))
+    img = rng.uniform(size=(5, 7))
+    mask = img > 0.5
+    out, T2, (m2,) = display_oriented(img, T, [mask])
+    h, w = out.shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    P2 = transform_points(T2, np.stack([uu.ravel(), vv.ravel(), np.zeros(h * w)], axis=1))
+    uvw = transform_points(np.linalg.inv(T), P2)
+    assert np.allclose(uvw[:, 2], 0.0) and np.allclose(uvw[:, :2], np.round(uvw[:, :2]))
+    src = np.round(uvw[:, :2]).astype(int)
+    assert np.allclose(out.ravel(), img[src[:, 1], src[:, 0]])
+    assert np.array_equal(m2.ravel(), mask[src[:, 1], src[:, 0]])
+    nz = abs(T[2, 2]) > 0.7
+    down = np.array([0.0, 1.0, 0.0]) if nz else np.array([0.0, 0.0, -1.0])
+    assert float(T2[:3, 1] @ down) >= 0

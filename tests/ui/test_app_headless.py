@@ -1,0 +1,89 @@
+"""The console's wiring without a browser: requests through ConsoleApp, events back into the panels, a click
+ray on a slice plane picking the target, an unreachable plan showing its reason, viewers refused."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from console.ui import ConsoleApp
+from console.worker import ProcedureWorker, State
+from console.worker import requests as rq
+from tests.browser.procedure_double import ProcedureDouble
+
+
+class _FakeClient:
+    """Stands in for a browser's ClientHandle (an id and a notification sink): the only fake, because a
+    second real browser is what tests/browser does."""
+
+    def __init__(self, client_id: int) -> None:
+        self.client_id = client_id
+        self.notes: list[tuple[str, str]] = []
+
+    def add_notification(self, title: str, body: str, **_: Any) -> None:
+        self.notes.append((title, body))
+
+
+@pytest.fixture()
+def app() -> Iterator[tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]]:
+    double = ProcedureDouble(seed=2)
+    worker = ProcedureWorker(double, synchronous=True)
+    a = ConsoleApp(worker, refresh_hz=50.0).start()
+    try:
+        yield a, worker, double
+    finally:
+        a.stop()
+        worker.stop()
+
+
+def _wait(cond: Any, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert cond()
+
+
+def test_next_steps_pick_and_unreachable_plan(app: tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]) -> None:
+    a, worker, double = app
+    for _ in range(3):
+        a.next_step(None)  # Connect, AcquireVolume, Register (synchronous worker: done on return)
+    assert worker.state is State.REGISTERED
+    a.refresh()
+    assert "REGISTERED" in a.status.badge.content
+    assert "RMS" in a.registration_panel.info.content
+    assert a.display_volume is not None
+    # a click ray straight down onto the axial plane above the lesion picks a point on that plane
+    _wait(lambda: a.scene.plane_geometry("/preop/axial") is not None)
+    geo = a.scene.plane_geometry("/preop/axial")
+    assert geo is not None
+    z = geo[0][2, 3]
+    lesion = double.lesion_center
+    hit = a.scene.pick_ray("/preop/axial", np.array([lesion[0], lesion[1], z + 200.0]), np.array([0.0, 0.0, -1.0]),
+                           None)
+    assert hit is not None and np.allclose(hit, [lesion[0], lesion[1], z])
+    assert np.allclose(a.selection.target, hit)  # type: ignore[arg-type]
+    # the other two planes moved through the pick
+    assert a.display_panel.index["coronal"].value != 0
+    # an entry far off the robot's axis: the plan is refused with the reason, shown in the plan panel
+    a.selection.set_entry(lesion + np.array([0.0, 0.0, 60.0]))
+    a.next_step(None)  # SetTarget with that entry
+    a.next_step(None)  # Plan
+    assert worker.state is State.TARGET_SET
+    a.refresh()
+    assert "NO" in a.plan_panel.info.content and "joint limit" in a.plan_panel.info.content
+    assert "Plan refused" in " ".join(line.text for line in a.model.snapshot().log)
+
+
+def test_viewer_requests_are_not_sent(app: tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]) -> None:
+    a, worker, _ = app
+    a.control.take(7)
+    viewer = _FakeClient(8)
+    assert not a.submit(rq.Connect(), viewer)  # type: ignore[arg-type]
+    assert worker.state is State.IDLE
+    assert viewer.notes and viewer.notes[0][0] == "View only" and "browser 7 has control" in viewer.notes[0][1]
+    a.emergency(viewer)  # type: ignore[arg-type]  # EMERGENCY is for everyone
+    assert worker.state is State.EMERGENCY
