@@ -191,3 +191,24 @@ def test_tip_offset_table_round_trips_and_validates(tmp_path: Path) -> None:
         TipOffsetTable(np.array([0.0, 90.0]), {"across": {}})
     with pytest.raises(TipOffsetError, match="cannot read"):
         TipOffsetTable.load(tmp_path / "absent.json")
+
+
+def test_prior_direction_fusion_weighs_the_fit_against_the_kinematics() -> None:
+    entry, a = np.zeros(3), unit(np.array([1.0, 0.3, 0.0]))
+    tip = entry + 20 * a  # short and wide: the fit's direction is uncertain
+    w = unit(np.cross(a, [0.0, 0.0, 1.0]))
+    n = unit(np.cross(a, w))
+    pose = SlicePose.from_normal(0.5 * (entry + tip), n, read_hint=unit(a + 0.4 * w))
+    T = pose.T_patient_pixel(SHAPE, SPACING)
+    mask = bar_mask(pose, entry, tip, 4.0)
+    turned = unit(a + np.tan(np.radians(4.0)) * w)  # the FK direction, 4° off in the slice plane
+    prior = NeedlePrior(entry, turned, 20.0)
+    plain = locate_needle(mask, T, prior=prior, tip_offset=ZERO)
+    trust_fk = locate_needle(mask, T, prior=prior, tip_offset=ZERO, prior_direction_sigma_deg=0.01)
+    trust_img = locate_needle(mask, T, prior=prior, tip_offset=ZERO, prior_direction_sigma_deg=1e4)
+    ang = lambda u, v: float(np.degrees(np.arccos(min(1.0, float(u @ v)))))  # noqa: E731
+    assert ang(trust_fk.axis_patient, turned) < 0.05
+    assert ang(trust_img.axis_patient, plain.axis_patient) < 0.01
+    mid = locate_needle(mask, T, prior=prior, tip_offset=ZERO, prior_direction_sigma_deg=3.0)
+    assert ang(mid.axis_patient, turned) < ang(plain.axis_patient, turned)
+    assert ang(mid.axis_patient, a) < 4.0

@@ -92,8 +92,9 @@ def test_full_update_finds_the_needle_despite_a_wrong_prior() -> None:
 
 def test_insertion_along_the_axis_takes_the_refined_only_path_and_moves_the_tip_slice() -> None:
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=1)
-    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
-                            prior=_fk_prior(world))
+    # (No re-estimation for a longer baseline here: that rule has its own test below.)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=_fk_prior(world))
     for _ in range(3):
         _, ev = _step(trk, world)
     assert isinstance(ev, EstimateEvent) and ev.next_path == "refined_only"
@@ -113,6 +114,28 @@ def test_insertion_along_the_axis_takes_the_refined_only_path_and_moves_the_tip_
     # The tip cross-section followed the tip: 24 mm deeper along the needle.
     tip_cut_after = trk.planner.plan_cross_sections(trk.predicted_needle()).tip.position
     assert float((tip_cut_after - tip_cut_before) @ world.direction) == pytest.approx(24.0, abs=1.5)
+
+
+def test_a_deeper_needle_gets_its_orientation_re_estimated_on_a_longer_baseline() -> None:
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 22.0, seed=8)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
+                            prior=_fk_prior(world))
+    for _ in range(3):
+        _, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent) and trk.axis is not None
+    first_baseline = trk.axis.baseline_mm
+    paths = []
+    for _ in range(4):
+        world.depth += 6.0
+        trk.update_prior(NeedlePrior(_fk_prior(world).entry_patient, _fk_prior(world).direction_patient, world.depth))
+        while True:
+            _, ev = _step(trk, world)
+            if isinstance(ev, EstimateEvent):
+                paths.append(ev.path)
+                break
+    # Refined-only while the baseline could not grow much, then a full update on the longer baseline.
+    assert paths[0] == "refined_only" and "full" in paths
+    assert trk.axis.baseline_mm >= 1.5 * first_baseline
 
 
 def test_lateral_movement_in_the_plane_sends_the_tracker_back_to_the_cross_sections() -> None:

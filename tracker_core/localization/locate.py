@@ -9,11 +9,12 @@ optionally the out-of-plane coordinate from the cross-section axis line; a confi
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from tracker_core.geometry import FloatArray, check_affine
+from tracker_core.geometry import FloatArray, check_affine, rotation_about_axis
 
 from .mask_line import MaskLine, fit_mask_line
 from .needle_types import LocalizationError, NeedleEstimate, NeedlePrior, as_point, as_unit
@@ -69,6 +70,7 @@ def locate_needle(
     cross_section_points: ArrayLike | None = None,
     through_plane_line: tuple[ArrayLike, ArrayLike] | None = None,
     through_plane_max_mm: float | None = None,
+    prior_direction_sigma_deg: float | None = None,
     max_gap_mm: float | None = None,
 ) -> NeedleEstimate:
     """Physical entry, tip and axis (patient LPS mm) of the needle in one refined slice's mask.
@@ -91,6 +93,10 @@ def locate_needle(
       in its 5 mm slab the needle lies). With ``through_plane_max_mm`` (half the slab thickness), a line
       that passes farther than that from the plane at either end is contradicted by this slice, which sees
       the needle inside its slab, and is not used.
+    * ``prior_direction_sigma_deg``: when given (with a prior), the in-plane direction is the
+      inverse-variance blend of the mask's centre-line fit (its standard error from the fit) and the
+      prior's direction projected into the slice: a short, wide artifact leans on the kinematics, a long
+      thin one on the image.
     """
     T = check_affine(T_patient_pixel, "T_patient_pixel")
     if prior is not None and not isinstance(prior, NeedlePrior):
@@ -107,6 +113,18 @@ def locate_needle(
     expected = (prior.entry_patient, prior.tip_patient) if prior is not None else None
     line: MaskLine = fit_mask_line(mask, T, orient=orient, max_gap_mm=max_gap_mm, expected_ends=expected)
     a = line.axis_patient
+    if prior is not None and prior_direction_sigma_deg is not None and np.isfinite(line.direction_sigma_rad):
+        n_pl = line.normal_patient
+        p_in = prior.direction_patient - float(prior.direction_patient @ n_pl) * n_pl
+        if float(np.linalg.norm(p_in)) > 0.5:
+            p_in = p_in / float(np.linalg.norm(p_in))
+            phi = float(np.arctan2(float(np.cross(a, p_in) @ n_pl), float(a @ p_in)))  # a → prior, about n
+            w_fit = 1.0 / max(line.direction_sigma_rad, 1e-6) ** 2
+            w_pr = 1.0 / np.radians(max(prior_direction_sigma_deg, 1e-3)) ** 2
+            R = rotation_about_axis(n_pl, phi * w_pr / (w_pr + w_fit))
+            a_new = R @ a
+            line = replace(line, axis_patient=a_new, across_patient=np.cross(n_pl, a_new))
+            a = a_new
     art_entry, art_tip = line.start_patient, line.end_patient
 
     table = tip_offset if tip_offset is not None else default_tip_offset_table()
@@ -146,7 +164,13 @@ def locate_needle(
     seg = tip - entry
     if float(np.linalg.norm(seg)) < 1e-6:
         raise LocalizationError("the located needle has zero length (entry == tip)")
-    axis = seg / float(np.linalg.norm(seg))
+    # The direction is the centre-line fit over the whole mask (better than two end points, each a pixel
+    # or so uncertain); when fused, its out-of-plane slope is the cross-section line's.
+    axis = a.copy()
+    if fused:
+        n = line.normal_patient
+        axis = a + (float(d @ n) / float(d @ a)) * n
+        axis = axis / float(np.linalg.norm(axis))
 
     # ---------------------------------------------------------------- confidence
     terms: dict[str, float] = {}

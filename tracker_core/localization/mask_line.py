@@ -46,6 +46,9 @@ class MaskLine:
     """Unit normal of the slice plane (patient LPS)."""
     across_patient: FloatArray
     """Unit in-plane direction perpendicular to the axis: ``normal × axis``."""
+    direction_sigma_rad: float = float("nan")
+    """Standard error of the in-plane direction from the centre-line fit (radians, inflated ×2 for the
+    artifact's correlated lopsidedness); NaN when too few bins were fitted."""
 
     @property
     def start_patient(self) -> FloatArray:
@@ -134,6 +137,7 @@ def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayL
     first = pca(P)
     c, a = first.centroid, first.axis
     hint = np.asarray(orient, dtype=np.float64).reshape(3) if orient is not None else None
+    dir_sigma = float("nan")
 
     for _ in range(max(0, refine_iterations)):
         X = P - c
@@ -162,6 +166,11 @@ def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayL
         if tb.size < 2:
             break
         slope, icpt = np.polyfit(tb, sb, 1)
+        if tb.size > 3:
+            resid = sb - (slope * tb + icpt)
+            sxx = float(np.sum((tb - tb.mean()) ** 2))
+            sd = float(np.sqrt(np.sum(resid**2) / (tb.size - 2)))
+            dir_sigma = 2.0 * max(sd, 0.25 * px) / np.sqrt(max(sxx, 1e-9))
         new_a = a + slope * across
         new_a /= np.linalg.norm(new_a)
         c = c + icpt * across
@@ -211,7 +220,7 @@ def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayL
     if not on.any():
         # A mask too thin for the band (e.g. 1-px wide): fall back to the points' own extent.
         return MaskLine(c, a, float(t.min()) - 0.5 * px, float(t.max()) + 0.5 * px, evr, ev2, width, n_pix,
-                        normal, across)
+                        normal, across, dir_sigma)
     idx = np.flatnonzero(on)
     # Runs of "on" samples, merged over gaps up to `gap`.
     breaks = np.flatnonzero(np.diff(idx) * dt > gap + 1e-9)
@@ -243,7 +252,7 @@ def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayL
         o_in = float(np.clip(np.median(occ[j_lo:j_hi + 1]), 0.25, 1.0)) if j_hi >= j_lo else o_ref
         t_end = float(ts[j_hi]) - 0.5 * dt + float(occ[j_hi:hi_stop + 1].sum()) * dt / o_in
         t_start = float(ts[j_lo]) + 0.5 * dt - float(occ[lo_stop:j_lo + 1].sum()) * dt / o_in
-    return MaskLine(c, a, t_start, t_end, evr, ev2, width, n_pix, normal, across)
+    return MaskLine(c, a, t_start, t_end, evr, ev2, width, n_pix, normal, across, dir_sigma)
 
 
 def T_pixel_inplane_from(T_patient_pixel: FloatArray, normal: FloatArray) -> FloatArray:

@@ -86,7 +86,8 @@ class NeedleEstimate:
     tip_patient: FloatArray
     """Physical tip, patient LPS mm."""
     axis_patient: FloatArray
-    """Unit axis, entry → tip (patient LPS)."""
+    """Unit direction of the needle, entry → tip (patient LPS): the centre-line fit over the whole mask
+    (with the cross-section line's out-of-plane slope when fused), not merely ``tip − entry``."""
     confidence: float
     """0..1, the weighted geometric mean of ``confidence_terms`` (docs/tracking.md)."""
     confidence_terms: Mapping[str, float] = field(default_factory=dict)

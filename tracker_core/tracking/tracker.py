@@ -92,6 +92,17 @@ class TrackerConfig:
     """A prior turned by more than this (robot re-oriented) restarts from the prior."""
     reset_shift_mm: float = 5.0
     """A prior entry moved by more than this restarts from the prior."""
+    prior_direction_sigma_deg: float = 3.0
+    """Uncertainty of the FK's needle direction; the cross-section axis is fused with it by inverse
+    variance, so a short baseline (shallow needle) leans on the kinematics and a long one on the image."""
+    cross_section_sigma_mm: float = 0.7
+    """Uncertainty of one cross-section centre (artifact lopsidedness, pixel quantisation)."""
+    reestimate_baseline_gain: float = 1.5
+    """Re-estimate the orientation when the cross-sections could now be this many times farther apart
+    than when the axis was last estimated (the needle went deeper: a better axis is available)."""
+    tip_section_slack_mm: float = 3.0
+    """The refined view is incomplete if the tip cross-section saw the needle more than this beyond the
+    refined slice's tip."""
     min_confidence: float = 0.3
     """An estimate below this confidence is reported as a miss (with the estimate as ``partial``)."""
     plane_match_mm: float = 0.5
@@ -180,6 +191,7 @@ class ThreeSliceTracker:
         self._prior_at_reset: NeedlePrior | None = None
         self._cross: dict[CrossSectionPurpose, CrossSectionObservation] = {}
         self._axis: AxisEstimate | None = None
+        self._axis_baseline_mm = 0.0
         self._estimate: NeedleEstimate | None = None
         self._estimate_at: float = -np.inf
         self._estimate_prior_depth: float = 0.0
@@ -354,9 +366,32 @@ class ThreeSliceTracker:
         if ang > self.config.max_axis_disagreement_deg:
             return self._miss(purpose, f"axis from the cross-sections is {ang:.1f}° from the predicted needle "
                                        f"(> {self.config.max_axis_disagreement_deg}°): refused", t)
+        ax = self._fuse_with_prior(ax)
         self._axis = ax
+        self._axis_baseline_mm = ax.baseline_mm
         self._misses = 0
         return AxisEvent(ax, t)
+
+    def _fuse_with_prior(self, ax: AxisEstimate) -> AxisEstimate:
+        """Inverse-variance blend of the cross-section direction with the prior's (small-angle model).
+
+        σ_image ≈ √2·σ_centre / baseline (rad); σ_prior from the config. The fused line keeps passing
+        through the midpoint of the two centres, which the cross-sections do measure well.
+        """
+        c = self.config
+        if self._prior is None or c.prior_direction_sigma_deg <= 0:
+            return ax
+        s_img = np.sqrt(2.0) * c.cross_section_sigma_mm / max(ax.baseline_mm, 1e-6)
+        s_pr = np.radians(c.prior_direction_sigma_deg)
+        w_img, w_pr = 1.0 / s_img**2, 1.0 / s_pr**2
+        d_pr = self._prior.direction_patient
+        if float(d_pr @ ax.direction_patient) < 0:
+            d_pr = -d_pr
+        d = w_img * ax.direction_patient + w_pr * d_pr
+        d = d / float(np.linalg.norm(d))
+        mid = 0.5 * (ax.entry_centre_patient + ax.tip_centre_patient)
+        half = 0.5 * ax.baseline_mm
+        return AxisEstimate(mid - half * d, mid + half * d, d, ax.acquired_at)
 
     def _locate(self, img: NDArray[np.generic], T: FloatArray) -> tuple[NeedleEstimate | None, str]:
         needle = self.predicted_needle()
@@ -375,14 +410,21 @@ class ThreeSliceTracker:
             est = locate_needle(det.mask, T, prior=orient, score=float(det.score), tip_offset=self.tip_offset,
                                 b0_patient=self._b0, cross_section_points=np.array(fresh) if fresh else None,
                                 through_plane_line=line,
-                                through_plane_max_mm=0.5 * self.config.planner.thickness_mm)
+                                through_plane_max_mm=0.5 * self.config.planner.thickness_mm,
+                                prior_direction_sigma_deg=self.config.prior_direction_sigma_deg or None)
         except LocalizationError as err:
             return None, f"refined slice: {err}"
         return est, ""
 
     def _is_whole(self, est: NeedleEstimate) -> tuple[bool, str]:
-        expected = self.predicted_needle().depth_mm
         c = self.config
+        tip_obs = self._cross.get("tip")
+        if tip_obs is not None:
+            beyond = float((tip_obs.centre_patient - est.tip_patient) @ est.axis_patient)
+            if beyond > c.tip_section_slack_mm:
+                return False, (f"the tip cross-section saw the needle {beyond:.1f} mm beyond the refined "
+                               "slice's tip")
+        expected = self.predicted_needle().depth_mm
         if expected < c.min_whole_check_mm or est.length_mm >= c.whole_fraction * expected:
             return True, ""
         return False, (f"needle seen over {est.length_mm:.1f} mm of the {expected:.1f} mm predicted "
@@ -457,7 +499,9 @@ class ThreeSliceTracker:
         self._misses = 0
         self._updates_since_full += 1
         c = self.config
-        need_full = (force_full or self._axis is None or (mv is not None and mv.moved_laterally)
+        s_e, s_t = self.planner.cut_depths(self.predicted_needle().depth_mm)
+        better_axis = (s_t - s_e) >= c.reestimate_baseline_gain * max(self._axis_baseline_mm, 1e-6)
+        need_full = (force_full or self._axis is None or better_axis or (mv is not None and mv.moved_laterally)
                      or (c.full_every > 0 and self._updates_since_full >= c.full_every))
         nxt: UpdatePath = "full" if need_full else "refined_only"
         self._start_cycle(nxt)
