@@ -56,6 +56,12 @@ class SimSuiteConfig:
     cert_out: Path | None = None
     robot_initial_steps: list[int] | None = None
     """Start pose of the simulated robot (whole steps per joint; default home)."""
+    lesion: Any = None
+    """The phantom's lesion (a ``tracker_core.mrsim.Lesion``; None: the phantom's default 23×14×7 mm box)."""
+    skip_prob_at_nominal: float | None = None
+    """Per-step loss probability of the simulated steppers at nominal pressure (None: the robot TOML's)."""
+    step_rate_loaded_hz: float | None = None
+    step_rate_unloaded_hz: float | None = None
 
     def apply_scenario(self, path: str | Path) -> None:
         """Take the suite's settings from a scenario file: ``seed``, ``needle_gauge`` and a ``scanner``
@@ -112,6 +118,10 @@ class RobotWorld:
     def fiducials_patient(self) -> FloatArray | None:
         return np.asarray(self.controller.truth().fiducials_patient_mm, dtype=np.float64)
 
+    def fiducial_radius_mm(self) -> float:
+        """The robot's fiducial spheres are drawn at the size its configuration says they are."""
+        return float(self.controller.model_config.fiducial_diameter_mm) / 2.0
+
 
 class SimSuite:
     """Starts and stops the simulated scanner and robot controller together (context manager)."""
@@ -132,8 +142,10 @@ class SimSuite:
             except ImportError as exc:
                 log.warning("simulated robot controller not available (%s); scanner only", exc)
             else:
-                self.robot = SimController(SimControllerConfig(host=cfg.host, port=cfg.robot_port, seed=cfg.seed,
-                                                               initial_steps=cfg.robot_initial_steps)).start()
+                self.robot = SimController(SimControllerConfig(
+                    host=cfg.host, port=cfg.robot_port, seed=cfg.seed, initial_steps=cfg.robot_initial_steps,
+                    skip_prob_at_nominal=cfg.skip_prob_at_nominal, step_rate_loaded_hz=cfg.step_rate_loaded_hz,
+                    step_rate_unloaded_hz=cfg.step_rate_unloaded_hz)).start()
                 self.world = RobotWorld(self.robot, gauge=cfg.needle_gauge)
         renderer = self._renderer or self._make_renderer()
         try:
@@ -150,7 +162,13 @@ class SimSuite:
     def _make_renderer(self) -> SliceRenderer:
         cfg = self.config
         if cfg.renderer == "mrsim":
-            return MRSimRenderer(self.world, seed=cfg.seed, volume_spacing_mm=cfg.volume_spacing_mm)
+            simulator = None
+            if cfg.lesion is not None:
+                from tracker_core.mrsim import MRSimulator, Phantom
+
+                simulator = MRSimulator(Phantom.breast(seed=cfg.seed, lesion=cfg.lesion), seed=cfg.seed)
+            return MRSimRenderer(self.world, simulator=simulator, seed=cfg.seed,
+                                 volume_spacing_mm=cfg.volume_spacing_mm)
         if cfg.renderer == "reslice":
             return VolumeResliceRenderer(world=self.world, seed=cfg.seed)
         raise ValueError(f"SimSuiteConfig.renderer must be 'mrsim' or 'reslice', got {cfg.renderer!r}")
@@ -196,3 +214,20 @@ class SimSuite:
     def endpoints(self) -> dict[str, Any]:
         return {"scanner": self.scanner_url, "scanner_images": self.scanner_ws_url, "robot": self.robot_url,
                 "scanner_certificate": str(self.config.cert_out or self.scanner_cert_path)}
+
+
+def suite_for_scenario(scenario: Any, *, host: str = "127.0.0.1", ports: tuple[int, int, int] = (0, 0, 0)) -> SimSuite:
+    """A (not yet started) suite set up as a ``console.scenario.Scenario`` describes: phantom seed and lesion,
+    needle gauge, stepper skipping and rates, scanner timing. Ports default to free ones."""
+    from tracker_core.mrsim import Lesion
+
+    le = scenario.lesion
+    lesion = (Lesion.sphere(center_patient=le.center_patient_mm, diameter_mm=le.diameter_mm) if le.kind == "sphere"
+              else Lesion.box(center_patient=le.center_patient_mm, size_mm=le.size_mm))
+    cfg = SimSuiteConfig(host=host, scanner_port=ports[0], ws_port=ports[1], robot_port=ports[2],
+                         renderer=scenario.renderer, slice_period_s=scenario.slice_period_s,
+                         volume_duration_s=scenario.volume_duration_s, seed=scenario.seed,
+                         needle_gauge=scenario.needle_gauge, lesion=lesion,
+                         skip_prob_at_nominal=scenario.skip_prob, step_rate_loaded_hz=scenario.step_rate_loaded_hz,
+                         step_rate_unloaded_hz=scenario.step_rate_unloaded_hz)
+    return SimSuite(cfg)

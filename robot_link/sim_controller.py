@@ -182,6 +182,13 @@ class SimController:
         with self._lock:
             return self._state
 
+    def go_silent(self, duration_s: float) -> None:
+        """Simulator only, in process: send nothing and answer nothing for ``duration_s`` (as ``SIM_``
+        ``{"inject": "disconnect"}`` does over the wire)."""
+        if not (np.isfinite(duration_s) and duration_s > 0):
+            raise ValueError(f"duration_s must be > 0, got {duration_s}")
+        self._silent_until = time.monotonic() + float(duration_s)
+
     def truth(self) -> Truth:
         """Thread-safe snapshot of the ground truth (real needle, placement, fiducials), patient mm."""
         with self._lock:

@@ -69,6 +69,12 @@ class WorldSource(Protocol):
         ...
 
 
+def fiducial_radius_of(world: object) -> float | None:
+    """The world's fiducial sphere radius (mm) if it states one (``fiducial_radius_mm()``), else None."""
+    fn = getattr(world, "fiducial_radius_mm", None)
+    return None if fn is None else float(fn())
+
+
 @runtime_checkable
 class SliceRenderer(Protocol):
     """Draws what the scanner acquires."""
@@ -221,14 +227,17 @@ class MRSimRenderer:
         fid = self.world.fiducials_patient() if self.world is not None else None
         res = self.simulator.slice(pose, self._needle(), shape=(int(shape[0]), int(shape[1])),
                                    spacing=(float(spacing_mm[0]), float(spacing_mm[1])),
-                                   thickness_mm=float(thickness_mm), fiducials_patient=fid, noise_seed=noise_seed)
+                                   thickness_mm=float(thickness_mm), fiducials_patient=fid,
+                                   fiducial_radius_mm=fiducial_radius_of(self.world), noise_seed=noise_seed)
         truth = {"renderer": "mrsim", "needle": jsonable(res.truth),
                  "artifact_pixels": int(np.count_nonzero(res.artifact_mask))}
         return np.asarray(res.image, dtype=np.float32), truth
 
     def render_volume(self) -> Volume:
         fid = self.world.fiducials_patient() if self.world is not None else None
-        vol = self.simulator.volume(needle=self._needle(), fiducials_patient=fid, spacing_mm=self.volume_spacing_mm)
+        vol = self.simulator.volume(needle=self._needle(), fiducials_patient=fid,
+                                    fiducial_radius_mm=fiducial_radius_of(self.world),
+                                    spacing_mm=self.volume_spacing_mm)
         return Volume(np.asarray(vol.array, dtype=np.float32), np.asarray(vol.T_patient_voxel, dtype=np.float64))
 
 

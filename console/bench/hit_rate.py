@@ -1,0 +1,47 @@
+"""``bench hit-rate``: randomised biopsies with stepper skipping, open loop (kinematics only) vs closed loop.
+
+For each lesion kind (the paper's 23×14×7 mm box and a 5 mm sphere) and each seed, the same randomised
+scenario (lesion position, skip probability, a pressure drop during the alignment) runs twice on a fresh
+simulated suite: once open loop, once with the three-slice tracker and correction loop. A hit is the
+simulator's REAL needle tip inside the lesion at the end.
+Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from tqdm import tqdm
+
+from .procedure_runs import extra_options, randomised_scenario, run_trial
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    opts = extra_options(args)
+    n = int(opts.get("trials", 3 if args.quick else 50))
+    kinds = opts.get("kinds", "box,sphere").split(",")
+    trials: list[dict[str, Any]] = []
+    summary: dict[str, Any] = {}
+    for kind in kinds:
+        hits = {True: 0, False: 0}
+        for i in tqdm(range(n), desc=f"hit-rate {kind}"):
+            seed = args.seed * 100_000 + i
+            for closed in (False, True):
+                sc = randomised_scenario(seed, lesion_kind=kind, closed_loop=closed)
+                rep = run_trial(sc).report
+                hit = bool(rep.get("truth_tip_in_lesion"))
+                hits[closed] += hit
+                trials.append({"lesion": kind, "seed": seed, "closed_loop": closed, "hit": hit,
+                               "outcome": rep["outcome"], "truth_tip_to_target_mm": rep.get("truth_tip_to_target_mm"),
+                               "final_tip_error_mm": rep.get("final_tip_error_mm"),
+                               "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
+                               "n_retractions": rep["n_retractions"], "procedure_time_s": rep["procedure_time_s"]})
+        summary[f"{kind}_closed_loop_hit_rate"] = hits[True] / n
+        summary[f"{kind}_open_loop_hit_rate"] = hits[False] / n
+    first = kinds[0]
+    summary["closed_loop_hit_rate"] = summary[f"{first}_closed_loop_hit_rate"]
+    summary["open_loop_hit_rate"] = summary[f"{first}_open_loop_hit_rate"]
+    summary["n_trials"] = n
+    summary["lesion_kinds"] = kinds
+    return {"trials": trials, "summary": summary}

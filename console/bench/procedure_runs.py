@@ -1,0 +1,83 @@
+"""Shared machinery of the procedure benchmarks: one headless biopsy on a fresh simulated suite.
+
+Every trial runs the real procedure over the real Access-i and OpenIGTLink links against the simulated suite,
+exactly as ``needle-console run --headless`` does; only the scoring reads the simulator's truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from console.headless import RunResult, run_procedure
+from console.scenario import FaultSpec, LesionSpec, Scenario
+from console.sim_suite import suite_for_scenario
+from console.worker.procedure import ProcedureConfig
+from tracker_core.scanner import simulator_licence_path
+
+log = logging.getLogger(__name__)
+
+
+def extra_options(args: Any) -> dict[str, str]:
+    """``KEY=VALUE`` benchmark options from ``bench NAME ... KEY=VALUE``."""
+    out: dict[str, str] = {}
+    for item in getattr(args, "extra", []) or []:
+        if "=" not in item:
+            raise ValueError(f"benchmark option {item!r} must be KEY=VALUE")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def run_trial(scenario: Scenario, *, segmenter: Any = None, keep_events: bool = False,
+              procedure_overrides: dict[str, Any] | None = None) -> RunResult:
+    """One headless procedure on a fresh suite set up from ``scenario``."""
+    suite = suite_for_scenario(scenario).start()
+    try:
+        config = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
+                                 scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
+                                 robot_port=suite.robot.port, closed_loop=scenario.closed_loop,
+                                 insert_step_mm=scenario.insert_step_mm,
+                                 target_tolerance_mm=scenario.target_tolerance_mm,
+                                 acquisition_s=scenario.slice_period_s)
+        if procedure_overrides:
+            config = replace(config, **procedure_overrides)
+        return run_procedure(config, scenario, sim=suite, segmenter=segmenter, keep_events=keep_events)
+    finally:
+        suite.stop()
+
+
+def random_lesion_centre(rng: np.random.Generator) -> tuple[float, float, float]:
+    """A lesion centre inside the default phantom's breast, reachable by the default robot placement."""
+    c = np.array([10.0, -15.0, 5.0]) + rng.uniform([-15, -8, -10], [15, 8, 10])
+    return (float(c[0]), float(c[1]), float(c[2]))
+
+
+def randomised_scenario(seed: int, *, lesion_kind: str, closed_loop: bool, fast: bool = True,
+                        skip_prob: float | None = None) -> Scenario:
+    """A biopsy with stepper skipping and a pressure drop during the alignment (documented in
+    docs/benchmarks.md): the kind of fault the paper's correction loop exists for."""
+    rng = np.random.default_rng([seed, 7])
+    centre = random_lesion_centre(rng)
+    lesion = LesionSpec(kind="sphere", center_patient_mm=centre, diameter_mm=5.0) if lesion_kind == "sphere" \
+        else LesionSpec(kind="box", center_patient_mm=centre, size_mm=(23.0, 14.0, 7.0))
+    drop = FaultSpec(kind="pressure_drop", after_state="planned",
+                     params={"supply_kPa": float(rng.uniform(150, 240)), "duration_s": 3.0 if fast else 20.0,
+                             "joints": [str(j) for j in rng.choice(["yaw", "pitch", "lateral_x", "height_y"],
+                                                                  size=2, replace=False)]})
+    return Scenario(seed=int(seed), lesion=lesion,
+                    skip_prob=float(rng.uniform(0.01, 0.04)) if skip_prob is None else skip_prob,
+                    step_rate_loaded_hz=200.0 if fast else None, step_rate_unloaded_hz=400.0 if fast else None,
+                    slice_period_s=0.15 if fast else 0.289, volume_duration_s=1.0,
+                    closed_loop=closed_loop, faults=(drop,), max_time_s=240.0,
+                    source=f"randomised(seed={seed}, lesion={lesion_kind}, closed_loop={closed_loop})")
+
+
+def timed(fn: Any, *a: Any, **kw: Any) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    out = fn(*a, **kw)
+    return out, time.perf_counter() - t0

@@ -1,0 +1,107 @@
+"""``bench timing``: per tracking update, acquisition vs processing time, and the update period with and
+without orientation re-estimation, at the scanner's 289 ms per slice; plus one whole closed-loop procedure at
+the simulated robot's real step rates, for the procedure time against the paper's 13.5 ± 2.5 min.
+
+The tracking run holds the needle still (``act_on_estimates=False``) so that every period is the tracker's and
+the scanner's, not the robot's: "full" updates acquire entry, tip and refined slices; "refined" updates only the
+refined slice (every slice group then carries the refined plane). Options: ``updates=40``, ``procedure=1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+
+from console.headless import guided_requests
+from console.scenario import Scenario
+from console.sim_suite import suite_for_scenario
+from console.worker import ProcedureWorker, State
+from console.worker import events as ev
+from console.worker import requests as rq
+from console.worker.procedure import BiopsyProcedure, ProcedureConfig
+from tracker_core.scanner import simulator_licence_path
+
+from .procedure_runs import extra_options, randomised_scenario, run_trial
+
+
+class TimedSegmenter:
+    """Wraps the real segmenter and records how long each call takes (ms)."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.ms: list[float] = []
+
+    def segment(self, image: Any, kind: str) -> Any:
+        t0 = time.perf_counter()
+        out = self.inner.segment(image, kind)
+        self.ms.append(1000 * (time.perf_counter() - t0))
+        return out
+
+
+def tracking_periods(n_updates: int, seed: int) -> dict[str, Any]:
+    from tracker_core.segmentation import load_segmenter
+
+    sc = Scenario(seed=seed, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
+                  source="timing")
+    suite = suite_for_scenario(sc).start()
+    seg = TimedSegmenter(load_segmenter())
+    est: list[ev.NeedleEstimate] = []
+    try:
+        cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
+                              scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
+                              robot_port=suite.robot.port, act_on_estimates=False)
+        proc = BiopsyProcedure(cfg, segmenter=seg)
+        w = ProcedureWorker(proc, synchronous=True)
+        w.subscribe(lambda e: est.append(e) if isinstance(e, ev.NeedleEstimate) else None)
+        reqs = guided_requests(sc)
+        for r in reqs[:-1]:
+            w.submit(r)
+        w.submit(rq.InsertStep(depth_mm=30.0))
+        w.submit(reqs[-1])
+        t0 = time.time()
+        while w.state is State.TRACKING and len(est) < n_updates and time.time() - t0 < 300:
+            w.step()
+        assert proc.links is not None
+        rtt = [1000 * r for r in proc.links.scanner.rtt_s]
+        w.stop()
+        rendered = [r.render_s for r in getattr(suite.scanner, "records", [])] if suite.scanner else []
+    finally:
+        suite.stop()
+    full = [e.update_period_s for e in est[1:] if e.update_period_s is not None and not e.refined_only]
+    refined = [e.update_period_s for e in est[1:] if e.update_period_s is not None and e.refined_only]
+    return {"full": full, "refined": refined, "processing_ms": [e.processing_ms for e in est],
+            "segmentation_ms": seg.ms, "rtt_ms": rtt, "render_s": rendered, "n_estimates": len(est)}
+
+
+def _median(x: list[float]) -> float | None:
+    return float(np.median(x)) if x else None
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    opts = extra_options(args)
+    n = int(opts.get("updates", 12 if args.quick else 40))
+    tp = tracking_periods(n, args.seed)
+    trials: list[dict[str, Any]] = [{"kind": "tracking", **{k: v for k, v in tp.items()}}]
+    summary: dict[str, Any] = {
+        "update_period_s_full_median": _median(tp["full"]),
+        "update_period_s_refined_median": _median(tp["refined"]),
+        "processing_ms_median": _median(tp["processing_ms"]),
+        "processing_ms_p95": float(np.percentile(tp["processing_ms"], 95)) if tp["processing_ms"] else None,
+        "segmentation_ms_median": _median(tp["segmentation_ms"]),
+        "command_rtt_ms_median": _median(tp["rtt_ms"]),
+        "render_s_median": _median(tp["render_s"]),
+        "slice_period_s": 0.289,
+        "n_full_updates": len(tp["full"]), "n_refined_updates": len(tp["refined"]),
+        "paper_update_period_s_full": 11.98, "paper_update_period_s_refined": 1.63,
+    }
+    if int(opts.get("procedure", 0 if args.quick else 1)):
+        sc = randomised_scenario(args.seed, lesion_kind="box", closed_loop=True, fast=False)
+        rep = run_trial(sc).report
+        trials.append({"kind": "procedure", **rep})
+        summary["procedure_time_s"] = rep["procedure_time_s"]
+        summary["procedure_outcome"] = rep["outcome"]
+        summary["paper_procedure_time_min"] = "13.5 ± 2.5"
+    return {"trials": trials, "summary": summary}

@@ -1,0 +1,95 @@
+"""``bench tip-accuracy``: the paper's experiment — 11 insertions at depths 18.43–60.98 mm; the tracker's
+estimated physical tip vs the simulator's physical tip (3D Euclidean), and the axis angle error.
+
+Each trial: a fresh simulated suite (phantom seed and a lesion target varying with the trial), the guided
+pre-op flow, the initial 10 mm insertion, a manual insertion to the trial's depth, then tracking with
+``act_on_estimates=False`` until ``updates`` estimates (default 3) have arrived; the last one is scored.
+Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from console.headless import guided_requests
+from console.scenario import LesionSpec, Scenario
+from console.sim_suite import suite_for_scenario
+from console.worker import ProcedureWorker, State
+from console.worker import events as ev
+from console.worker import requests as rq
+from console.worker.procedure import BiopsyProcedure, ProcedureConfig
+from tracker_core.scanner import simulator_licence_path
+
+from .procedure_runs import extra_options, random_lesion_centre
+
+PAPER_DEPTHS_MM = (18.43, 60.98)
+
+
+def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None) -> dict[str, Any]:
+    rng = np.random.default_rng([seed, 11])
+    sc = Scenario(seed=seed, lesion=LesionSpec(center_patient_mm=random_lesion_centre(rng)),
+                  step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
+                  source=f"tip-accuracy(seed={seed}, depth={depth_mm:.2f})")
+    suite = suite_for_scenario(sc).start()
+    estimates: list[ev.NeedleEstimate] = []
+    try:
+        cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
+                              scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
+                              robot_port=suite.robot.port, act_on_estimates=False, segmenter=segmenter)
+        proc = BiopsyProcedure(cfg)
+        w = ProcedureWorker(proc, synchronous=True)
+        refused: list[str] = []
+        w.subscribe(lambda e: estimates.append(e) if isinstance(e, ev.NeedleEstimate) else
+                    refused.append(e.reason) if isinstance(e, ev.RequestRefused) else None)
+        reqs = guided_requests(sc)
+        for r in reqs[:-1]:
+            w.submit(r)
+        w.submit(rq.InsertStep(depth_mm=depth_mm - sc.initial_insert_mm))
+        w.submit(reqs[-1])
+        if refused:
+            raise RuntimeError(f"trial seed={seed}: {refused[0]}")
+        t0 = time.time()
+        while w.state is State.TRACKING and len(estimates) < updates and time.time() - t0 < 60:
+            w.step()
+        truth = suite.robot.truth()
+        w.stop()
+    finally:
+        suite.stop()
+    tip_true = np.asarray(truth.tip_patient_mm)
+    d_true = np.asarray(truth.T_patient_guide[:3, 2])
+    row: dict[str, Any] = {"seed": seed, "depth_mm": depth_mm, "n_estimates": len(estimates),
+                           "truth_tip_patient_mm": tip_true.tolist()}
+    if estimates:
+        e = estimates[-1]
+        tip = np.asarray(e.tip_patient)
+        ax = np.asarray(e.axis_patient)
+        row.update(tip_patient_mm=tip.tolist(), tip_error_mm=float(np.linalg.norm(tip - tip_true)),
+                   axis_error_deg=float(np.degrees(np.arccos(np.clip(abs(ax @ d_true), -1, 1)))),
+                   confidence=e.confidence, processing_ms=e.processing_ms)
+    return row
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    opts = extra_options(args)
+    n = int(opts.get("trials", 3 if args.quick else 11))
+    updates = int(opts.get("updates", 3))
+    depths = np.linspace(*PAPER_DEPTHS_MM, n)
+    trials = [one_trial(args.seed * 1000 + i, float(d), updates, opts.get("segmenter"))
+              for i, d in enumerate(tqdm(depths, desc="tip-accuracy"))]
+    errs = np.array([t["tip_error_mm"] for t in trials if "tip_error_mm" in t])
+    angs = np.array([t["axis_error_deg"] for t in trials if "axis_error_deg" in t])
+    found = len(errs)
+    summary = {
+        "tip_error_mm_mean": float(errs.mean()) if found else None,
+        "tip_error_mm_sd": float(errs.std(ddof=1)) if found > 1 else None,
+        "tip_error_mm_max": float(errs.max()) if found else None,
+        "axis_error_deg_mean": float(angs.mean()) if found else None,
+        "n_trials": n, "n_trials_with_estimate": found,
+        "paper_tip_error_mm": "1.179 ± 0.385",
+    }
+    return {"trials": trials, "summary": summary}

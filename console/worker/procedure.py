@@ -1,0 +1,645 @@
+"""``BiopsyProcedure``: the behaviour behind the worker's requests — Algorithms 1 and 2 of the paper.
+
+It owns the real links (the Access-i client and its image stream, the OpenIGTLink robot client), the robot's
+kinematic model, the segmenter and the three-slice tracker, and is driven only by
+:class:`console.worker.ProcedureWorker` (one thread). It speaks to any scanner and robot controller that
+follow the contracts; nothing here uses a simulator-only service.
+
+Safety rules carried out here (DESIGN.md):
+
+* no robot motion from a stale, low-confidence or out-of-ROI estimate (the correction planner holds), and
+  no estimate from a frame acquired while the robot was moving;
+* every motion is bounded (the correction policy's per-update bounds; the controller refuses out-of-limit
+  set-points);
+* any fault (scanner or robot link lost, frames stop arriving, the needle lost for too long) stops the robot
+  and ends in ABORTED with the reason; EMERGENCY goes straight to the robot from any thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robot_link import (
+    CorrectionPlan,
+    CorrectionPolicy,
+    JointState,
+    NeedleObservation,
+    RobotClient,
+    RobotError,
+    SerialNeedleRobot,
+    load_robot_config,
+    plan_correction,
+    register_robot,
+)
+from robot_link.model_config import DEFAULT_ROBOT_CONFIG, RobotModelConfig
+from tracker_core.geometry import FloatArray, SlicePose, invert_transform, transform_points, transform_vectors
+from tracker_core.localization import NeedlePrior
+from tracker_core.scanner import AccessIClient, ImageStream, ScannerError, ScannerFrame, load_licence
+from tracker_core.tracking import AxisEvent, EstimateEvent, MissEvent, ThreeSliceTracker, TrackerConfig
+from tracker_core.volume import Volume
+
+from . import events as ev
+from . import requests as rq
+from .skin import skin_entry, tissue_threshold
+from .states import State
+from .worker import RequestError, WorkerContext
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ProcedureConfig:
+    """Everything the procedure needs to reach its peers and how it behaves (mm, s)."""
+
+    scanner_url: str = "https://127.0.0.1:7787"
+    scanner_ws_url: str | None = None
+    scanner_ca_file: Path | None = None
+    scanner_ca_pem: bytes | None = None
+    scanner_insecure: bool = False
+    licence_file: Path | None = None
+    """The site's Access-i licence block (JSON). Required."""
+    robot_host: str = "127.0.0.1"
+    robot_port: int = 18944
+    robot_config: Path = DEFAULT_ROBOT_CONFIG
+    """The robot's kinematic model (the same TOML the lab gives its controller)."""
+    segmenter: str | None = None
+    """Segmenter weights (None: the shipped model; ``"classical"``: the baseline)."""
+    closed_loop: bool = True
+    """False: insert along the plan with kinematics only (the paper's first experiment)."""
+    insert_step_mm: float = 5.0
+    """Largest insertion between two tracking updates."""
+    target_tolerance_mm: float = 2.0
+    """The tip counts as on target when the remaining depth and the predicted lateral miss are within this."""
+    registration_max_rms_mm: float = 1.0
+    max_updates: int = 120
+    """Tracking updates before giving up (ABORTED)."""
+    frame_timeout_s: float = 3.0
+    """No frame for this long while tracking: the scanner link is treated as lost."""
+    max_consecutive_misses: int = 15
+    max_consecutive_holds: int = 12
+    max_retractions: int = 4
+    motion_timeout_s: float = 90.0
+    acquisition_s: float = 0.289
+    """Duration of one 2D acquisition; a frame whose acquisition began before the last motion ended is not used."""
+    scanner_clock_offset_s: float = 0.0
+    """Scanner clock minus this machine's clock (s), for the motion check above."""
+    cross_section_mode: str = "perpendicular"
+    act_on_estimates: bool = True
+    """False: track and publish estimates but never move the robot (accuracy measurements, observation)."""
+    correction: CorrectionPolicy = field(default_factory=CorrectionPolicy)
+    tracker: TrackerConfig | None = None
+
+
+@dataclass
+class _Links:
+    scanner: AccessIClient
+    stream: ImageStream
+    robot: RobotClient
+    rt_template: str
+    volume_template: str
+    scanner_info: dict[str, Any]
+
+
+class BiopsyProcedure:
+    """The procedure behind the worker (see the module docstring)."""
+
+    def __init__(self, config: ProcedureConfig, *, segmenter: Any = None) -> None:
+        self.config = config
+        self.model_config: RobotModelConfig = load_robot_config(config.robot_config)
+        self.robot_model = SerialNeedleRobot(self.model_config)
+        self._segmenter = segmenter
+        self.links: _Links | None = None
+        self.volume: Volume | None = None
+        self._tissue_thr: float | None = None
+        self.T_patient_robot: FloatArray | None = None
+        self.target_patient: FloatArray | None = None
+        self.entry_patient: FloatArray | None = None
+        self.plan_steps: list[int] | None = None
+        self.tracker: ThreeSliceTracker | None = None
+        self._assigned: dict[int, list[tuple[SlicePose, int]]] = {}
+        self._motion_end = 0.0
+        self._robot_lock = threading.Lock()
+        # Counters for reports.
+        self.n_updates = 0
+        self.n_corrections = 0
+        self.n_retractions = 0
+        self._misses = 0
+        self._holds = 0
+        self._last_estimate_at: float | None = None
+        self._tracking_started_at: float | None = None
+        self.started_at = time.time()
+        self.last_estimate: ev.NeedleEstimate | None = None
+        self.outcome: str | None = None
+
+    # ------------------------------------------------------------------ worker protocol
+    def handle(self, request: rq.Request, ctx: WorkerContext) -> None:
+        handler = getattr(self, "_on_" + request.kind, None)
+        if handler is None:
+            raise RequestError(f"{request.kind} is not handled by the biopsy procedure")
+        try:
+            handler(request, ctx)
+        except ScannerError as exc:
+            self._fault(ctx, "scanner", f"{request.kind}: {exc}", fatal=ctx.state is State.TRACKING)
+            raise RequestError(f"scanner: {exc}") from exc
+        except RobotError as exc:
+            self._fault(ctx, "robot", f"{request.kind}: {exc}", fatal=ctx.state is State.TRACKING)
+            raise RequestError(f"robot: {exc}") from exc
+
+    def step(self, ctx: WorkerContext) -> bool:
+        if ctx.state is not State.TRACKING or self.links is None or self.tracker is None:
+            return False
+        try:
+            return self._tracking_step(ctx)
+        except ScannerError as exc:
+            self._end_safely(ctx, "scanner", f"scanner link lost while tracking: {exc}")
+        except RobotError as exc:
+            self._end_safely(ctx, "robot", f"robot link lost while tracking: {exc}")
+        return True
+
+    def emergency(self, reason: str) -> None:
+        links = self.links
+        if links is not None:
+            links.robot.emergency()
+
+    def close(self) -> None:
+        links, self.links = self.links, None
+        if links is None:
+            return
+        try:
+            if links.robot.link_ok:
+                links.robot.set_state("STOP")
+        except RobotError as exc:
+            log.warning("robot STOP on close failed: %s", exc)
+        for fn in (links.scanner.stop, links.scanner.release_control, links.scanner.deregister):
+            try:
+                fn()
+            except ScannerError as exc:
+                log.warning("scanner %s on close failed: %s", fn.__name__, exc)
+        links.stream.stop()
+        links.scanner.close()
+        links.robot.close()
+
+    # ------------------------------------------------------------------ pre-op
+    def _on_Connect(self, req: rq.Connect, ctx: WorkerContext) -> None:
+        c = self.config
+        if c.licence_file is None:
+            raise RequestError("no Access-i licence file configured (--licence FILE)")
+        licence = load_licence(c.licence_file)
+        scanner = AccessIClient(c.scanner_url, ws_url=c.scanner_ws_url, ca_file=c.scanner_ca_file,
+                                ca_pem=c.scanner_ca_pem, insecure=c.scanner_insecure)
+        robot: RobotClient | None = None
+        try:
+            if not scanner.is_active():
+                raise RequestError("scanner reports it is not active")
+            version = scanner.version()
+            scanner.register(licence)
+            stream = scanner.open_image_stream("raw16bit")
+            scanner.request_control()
+            info = scanner.system_info()
+            rt = scanner.find_template(interactive=True)
+            vol_t = scanner.find_template(interactive=False)
+            robot = RobotClient(c.robot_host, c.robot_port).connect()
+            robot.set_state("START_UP")
+        except BaseException:
+            scanner.close()
+            if robot is not None:
+                robot.close()
+            raise
+        self.links = _Links(scanner, stream, robot, rt.id, vol_t.id, info)
+        rtt = list(scanner.rtt_s)
+        ctx.publish(ev.ConnectionInfo(
+            scanner={"url": c.scanner_url, "version": version, "system": info, "has_control": True,
+                     "realtime_template": rt.label, "volume_template": vol_t.label,
+                     "rtt_ms_median": 1000 * float(np.median(rtt)) if rtt else None},
+            robot={"host": c.robot_host, "port": c.robot_port, "model": self.model_config.name,
+                   "state": robot.state, "joints": self.robot_model.joint_names}))
+        ctx.set_state(State.CONNECTED, "scanner and robot connected, host control held")
+
+    def _on_AcquireVolume(self, req: rq.AcquireVolume, ctx: WorkerContext) -> None:
+        links = self._need_links()
+        ctx.publish(ev.Progress(task="volume", fraction=0.0, message="3D TrueFISP running"))
+        vol = links.scanner.acquire_volume(links.volume_template, links.stream)
+        self.volume = vol
+        self._tissue_thr = tissue_threshold(vol)
+        ctx.publish(ev.Progress(task="volume", fraction=1.0, message="volume received"))
+        ctx.publish(ev.VolumeReady(shape_kji=tuple(int(s) for s in vol.array.shape),  # type: ignore[arg-type]
+                                   spacing_mm=tuple(float(s) for s in vol.spacing),  # type: ignore[arg-type]
+                                   orientation=vol.orientation, T_patient_voxel=vol.T_patient_voxel.tolist(),
+                                   volume=vol))
+        ctx.set_state(State.VOLUME_ACQUIRED, repr(vol))
+
+    def _on_Register(self, req: rq.Register, ctx: WorkerContext) -> None:
+        links = self._need_links()
+        if self.volume is None:
+            raise RequestError("no pre-op volume")
+        try:
+            res = register_robot(self.volume.array, self.volume.T_patient_voxel, self.model_config)
+        except ValueError as exc:
+            raise RequestError(f"registration failed: {exc}") from exc
+        if not res.rms_mm <= req.max_rms_mm:
+            raise RequestError(f"registration RMS {res.rms_mm:.2f} mm exceeds {req.max_rms_mm} mm: check the "
+                               f"fiducials (residuals {np.round(res.residuals_mm, 2).tolist()} mm)")
+        links.robot.set_state("CALIBRATION")
+        links.robot.send_registration(res.T_robot_patient)
+        self.T_patient_robot = res.T_patient_robot
+        fid = transform_points(res.T_patient_robot, self.model_config.fiducials_robot_mm)
+        ctx.publish(ev.RegistrationDone(T_patient_robot=res.T_patient_robot.tolist(), rms_mm=float(res.rms_mm),
+                                        residuals_mm=[float(r) for r in res.residuals_mm],
+                                        fiducials_patient=np.asarray(fid).tolist()))
+        ctx.set_state(State.REGISTERED, f"{res.n_matched} fiducials, RMS {res.rms_mm:.2f} mm")
+
+    def _on_SetTarget(self, req: rq.SetTarget, ctx: WorkerContext) -> None:
+        vol = self.volume
+        assert vol is not None
+        t = np.asarray(req.target_patient)
+        ijk = vol.patient_to_voxel(t)
+        if np.any(ijk < -0.5) or np.any(ijk > np.array(vol.shape_ijk) - 0.5):
+            raise RequestError(f"target {np.round(t, 1).tolist()} mm is outside the pre-op volume")
+        self.target_patient = t
+        self.entry_patient = None if req.entry_patient is None else np.asarray(req.entry_patient)
+        self.plan_steps = None
+        ctx.publish(ev.TargetSet(target_patient=t.tolist(),
+                                 entry_patient=None if self.entry_patient is None else self.entry_patient.tolist()))
+        ctx.set_state(State.TARGET_SET, f"target {np.round(t, 1).tolist()} mm")
+
+    def _on_Plan(self, req: rq.Plan | rq.Replan, ctx: WorkerContext) -> None:
+        links = self._need_links()
+        T_pr, tgt = self._need_plan_inputs()
+        T_rp = invert_transform(T_pr)
+        entry_r = None if self.entry_patient is None else transform_points(T_rp, self.entry_patient)
+        ik = self.robot_model.solve(transform_points(T_rp, tgt), entry_robot=entry_r)
+        q = self.robot_model.from_steps(ik.steps)
+        guide = self.robot_model.guide_pose(q)
+        d_p = transform_vectors(T_pr, guide[:3, 2])
+        g_p = transform_points(T_pr, guide[:3, 3])
+        skin = self._skin(g_p, d_p)
+        entry_p = skin if skin is not None else g_p
+        ctx.publish(ev.PlanReady(reachable=bool(ik.reachable), reason=ik.reason, q_steps=[int(s) for s in ik.steps],
+                                 entry_patient=np.asarray(entry_p).tolist(), target_patient=tgt.tolist(),
+                                 direction_patient=np.asarray(d_p).tolist(),
+                                 rounding_error_mm=float(ik.rounding_error_mm)))
+        if not ik.reachable:
+            raise RequestError(f"target not reachable: {ik.reason}")
+        # The controller checks reachability itself (TGT_ → REACHABLE_TARGET) before it will move there.
+        T_target = np.eye(4)
+        T_target[:3, 3] = tgt
+        T_target[:3, :3] = transform_vectors(T_pr, guide[:3, :3].T).T
+        if links.robot.state not in ("PLANNING", "TARGETING"):
+            links.robot.set_state("PLANNING")
+        links.robot.set_state("TARGETING")
+        links.robot.send_target(T_target)
+        self.plan_steps = [int(s) for s in ik.steps]
+        ctx.set_state(State.PLANNED, f"reachable; rounding {ik.rounding_error_mm:.2f} mm at the target")
+
+    def _on_Move(self, req: rq.Move, ctx: WorkerContext) -> None:
+        links = self._need_links()
+        assert self.plan_steps is not None
+        links.robot.set_state("MOVE_TO_TARGET")  # the controller moves the guide to the accepted target
+        js = self._wait_motion(ctx)
+        # The controller's own IK may park the guide elsewhere on the same needle line; the console's plan
+        # (which fixed the insertion depth) is the one to follow.
+        want = [*self.plan_steps[:-1], int(js.q[-1])]
+        if list(js.q) != want:
+            links.robot.move_joints(want)
+            self._wait_motion(ctx)
+        ctx.set_state(State.ALIGNED, "needle guide at the planned pose")
+
+    def _on_InitialInsert(self, req: rq.InitialInsert, ctx: WorkerContext) -> None:
+        links = self._need_links()
+        if not 0 < req.depth_mm <= 30:
+            raise RequestError(f"initial insertion must be in (0, 30] mm, got {req.depth_mm}")
+        # The paper's 10 mm are into the breast: add the air gap between the guide tip and the skin.
+        gap = self._gap_to_skin_mm()
+        links.robot.insert(gap + req.depth_mm)
+        self._wait_motion(ctx)
+        ctx.set_state(State.INSERTED, f"needle inserted {req.depth_mm:.1f} mm past the skin ({gap:.1f} mm air gap)")
+
+    def _on_StartTracking(self, req: rq.StartTracking, ctx: WorkerContext) -> None:
+        links = self._need_links()
+        if self.tracker is None:
+            self.tracker = ThreeSliceTracker(self._load_segmenter(), self._tracker_config(),
+                                             prior=self._prior())
+            poses = self.tracker.planned_poses()
+            links.scanner.configure_template(links.rt_template, poses)
+            self._assigned = {g: [(p, g)] for g, p in poses.items()}
+            links.robot.set_state("MANUAL")  # corrections and insertion steps from here on
+        links.scanner.start(links.rt_template)
+        links.stream.drain()
+        self._tracking_started_at = self._tracking_started_at or time.time()
+        self._motion_end = max(self._motion_end, time.time())
+        ctx.set_state(State.TRACKING, "three-slice tracking running" if self.config.closed_loop
+                      else "open loop: inserting along the plan")
+
+    def _on_PauseTracking(self, req: rq.PauseTracking, ctx: WorkerContext) -> None:
+        self._need_links().scanner.stop()
+        ctx.set_state(State.PAUSED, "paused by the operator")
+
+    def _on_StopTracking(self, req: rq.StopTracking, ctx: WorkerContext) -> None:
+        self._end_safely(ctx, "worker", "operator stop", fatal=False)
+
+    def _on_InsertStep(self, req: rq.InsertStep, ctx: WorkerContext) -> None:
+        self._move_needle(ctx, req.depth_mm)
+
+    def _on_Retract(self, req: rq.Retract, ctx: WorkerContext) -> None:
+        self._move_needle(ctx, -abs(req.depth_mm))
+        self.n_retractions += 1
+
+    def _on_Replan(self, req: rq.Replan, ctx: WorkerContext) -> None:
+        ctx.set_state(State.TARGET_SET, "re-planning")
+        self._on_Plan(req, ctx)
+
+    def _on_Abort(self, req: rq.Abort, ctx: WorkerContext) -> None:
+        self._end_safely(ctx, "worker", req.reason, fatal=False)
+
+    # ------------------------------------------------------------------ tracking
+    def _tracking_step(self, ctx: WorkerContext) -> bool:
+        links, tracker = self.links, self.tracker
+        assert links is not None and tracker is not None
+        c = self.config
+        if not links.robot.link_ok:
+            self._end_safely(ctx, "robot", "robot controller silent (watchdog)")
+            return True
+        if not c.closed_loop:
+            return self._open_loop_step(ctx)
+        frame = links.stream.get(timeout_s=c.frame_timeout_s)
+        acq_start = frame.acquisition_time.timestamp() - c.scanner_clock_offset_s - c.acquisition_s
+        if acq_start < self._motion_end:
+            return True  # acquired (partly) while the needle moved: not used for anything
+        t0 = time.perf_counter()
+        group = self._tracker_group(frame)
+        out = tracker.on_frame(group, frame.image, frame.T_patient_pixel, frame.acquisition_time.timestamp())
+        proc_ms = 1000 * (time.perf_counter() - t0)
+        ctx.publish(ev.FrameReceived(group=frame.slice_group_index, acquired_at_s=frame.acquisition_time.timestamp(),
+                                     received_at_s=frame.receive_time_s, T_patient_pixel=frame.T_patient_pixel.tolist(),
+                                     image=frame.image, score=None))
+        if isinstance(out, MissEvent):
+            self._misses += 1
+            ctx.publish(ev.Fault(source="tracker", reason=out.reason, fatal=False))
+            if self._misses >= c.max_consecutive_misses:
+                self._end_safely(ctx, "tracker", f"needle not found in {self._misses} consecutive slices: {out.reason}")
+                return True
+        elif isinstance(out, AxisEvent):
+            self._misses = 0
+        elif isinstance(out, EstimateEvent):
+            self._misses = 0
+            self._on_estimate(ctx, out, frame, proc_ms)
+        if ctx.state is State.TRACKING:
+            self._apply_geometry()
+        return True
+
+    def _on_estimate(self, ctx: WorkerContext, out: EstimateEvent, frame: ScannerFrame, proc_ms: float) -> None:
+        links = self.links
+        assert links is not None and self.target_patient is not None and self.T_patient_robot is not None
+        c = self.config
+        est = out.estimate
+        self.n_updates += 1
+        now = time.time()
+        period = None if self._last_estimate_at is None else now - self._last_estimate_at
+        self._last_estimate_at = now
+        tip = np.asarray(est.tip_patient)
+        event = ev.NeedleEstimate(
+            entry_patient=np.asarray(est.entry_patient).tolist(), tip_patient=tip.tolist(),
+            axis_patient=np.asarray(est.axis_patient).tolist(), confidence=float(est.confidence),
+            movement=out.movement.kind if out.movement is not None else "first",
+            tip_to_target_mm=float(np.linalg.norm(self.target_patient - tip)), processing_ms=proc_ms,
+            update_period_s=period, refined_only=out.path == "refined_only")
+        self.last_estimate = event
+        ctx.publish(event)
+        if not c.act_on_estimates:
+            return
+        js = links.robot.joint_state
+        if js is None:
+            raise RobotError("no JOINT_STATE from the controller")
+        obs = NeedleObservation(est.entry_patient, est.tip_patient, est.axis_patient,
+                                timestamp_s=frame.acquisition_time.timestamp() - c.scanner_clock_offset_s,
+                                confidence=float(est.confidence))
+        plan = plan_correction(self.robot_model, self.T_patient_robot, js.q, obs, self.target_patient,
+                               policy=c.correction, now_s=time.time())
+        self._act(ctx, plan)
+        if self.n_updates >= c.max_updates and ctx.state is State.TRACKING:
+            self._end_safely(ctx, "tracker", f"target not reached after {self.n_updates} updates")
+
+    def _act(self, ctx: WorkerContext, plan: CorrectionPlan) -> None:
+        links = self.links
+        assert links is not None
+        c = self.config
+        offset = [] if plan.estimate is None else [round(float(v)) for v in plan.estimate.offset_steps]
+        ctx.publish(ev.CorrectionApplied(action=plan.decision if plan.reref_steps is None or plan.decision != "continue"
+                                         else "reref", q_offset_steps=offset,
+                                         predicted_miss_mm=float(plan.miss_mm) if np.isfinite(plan.miss_mm) else -1.0,
+                                         detail={"reason": plan.reason, "ahead_mm": plan.ahead_mm,
+                                                 "limited": plan.limited}))
+        if plan.decision == "hold":
+            self._holds += 1
+            if self._holds >= c.max_consecutive_holds:
+                self._end_safely(ctx, "tracker", f"{self._holds} consecutive updates unusable: {plan.reason}")
+            return
+        self._holds = 0
+        if plan.reref_steps is not None:
+            links.robot.rereference(plan.reref_steps)
+            self.n_corrections += 1
+        if plan.decision == "continue":
+            ahead = float(plan.ahead_mm)
+            if ahead <= c.target_tolerance_mm:
+                self._reached(ctx, f"tip within {c.target_tolerance_mm} mm of the target "
+                                   f"(miss {plan.miss_mm:.2f} mm, {ahead:.2f} mm to go)")
+                return
+            self._move_needle(ctx, min(c.insert_step_mm, ahead))
+            return
+        # replan / retract: bounded re-orientation (and retraction) from the planner.
+        if plan.decision == "retract":
+            if self.n_retractions >= c.max_retractions:
+                self._end_safely(ctx, "tracker", f"still off target after {self.n_retractions} retractions")
+                return
+            self.n_retractions += 1
+            links.robot.insert(float(plan.insert_mm or -c.correction.retract_mm))
+            self._wait_motion(ctx)
+        if plan.joints_setpoint is not None:
+            links.robot.move_joints(plan.joints_setpoint)
+            self._wait_motion(ctx)
+        self.n_corrections += 1
+        self._after_motion()
+
+    def _open_loop_step(self, ctx: WorkerContext) -> bool:
+        """Kinematics only: insert to the planned depth in steps, no image feedback."""
+        links = self.links
+        assert links is not None and self.plan_steps is not None
+        js = links.robot.joint_state
+        assert js is not None
+        step = self.robot_model.joints[-1].step
+        remaining = (self.plan_steps[-1] - js.q[-1]) * step
+        if remaining <= step / 2:
+            self._reached(ctx, "planned insertion depth reached (open loop)")
+            return True
+        self._move_needle(ctx, min(self.config.insert_step_mm, remaining))
+        self.n_updates += 1
+        return True
+
+    def _reached(self, ctx: WorkerContext, why: str) -> None:
+        links = self.links
+        assert links is not None
+        links.scanner.stop()
+        self.outcome = "reached"
+        ctx.set_state(State.TARGET_REACHED, why)
+        ctx.publish(ev.ProcedureEnded(outcome="reached", summary=self.summary()))
+
+    # ------------------------------------------------------------------ helpers
+    def _move_needle(self, ctx: WorkerContext, depth_mm: float) -> None:
+        links = self._need_links()
+        if not np.isfinite(depth_mm) or abs(depth_mm) > 30:
+            raise RequestError(f"an insertion step must be within ±30 mm, got {depth_mm}")
+        links.robot.insert(float(depth_mm))
+        self._wait_motion(ctx)
+        self._after_motion()
+
+    def _wait_motion(self, ctx: WorkerContext) -> JointState:
+        links = self._need_links()
+        js = links.robot.wait_until_idle(timeout_s=self.config.motion_timeout_s)
+        self._motion_end = time.time()
+        ctx.publish(ev.JointState(q_steps=list(js.q), moving=js.moving, supply_kPa=js.supply_kPa))
+        return js
+
+    def _gap_to_skin_mm(self) -> float:
+        """Distance from the believed needle tip to the skin along the needle (0 if already in tissue)."""
+        links = self._need_links()
+        assert self.T_patient_robot is not None
+        js = links.robot.joint_state
+        if js is None:
+            raise RobotError("no JOINT_STATE from the controller")
+        q = self.robot_model.from_steps(js.q)
+        d = transform_vectors(self.T_patient_robot, self.robot_model.guide_pose(q)[:3, 2])
+        tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q))
+        skin = self._skin(tip, d)
+        if skin is None:
+            raise RequestError("the planned needle path never enters tissue in the pre-op volume")
+        return float((skin - tip) @ d)
+
+    def _after_motion(self) -> None:
+        if self.tracker is not None:
+            self.tracker.update_prior(self._prior())
+            if self.links is not None:
+                self.links.stream.drain()
+
+    def _prior(self) -> NeedlePrior:
+        """The tracker's kinematic prior: the believed FK needle, entering at the skin of the pre-op volume."""
+        links = self._need_links()
+        assert self.T_patient_robot is not None
+        js = links.robot.joint_state
+        if js is None:
+            raise RobotError("no JOINT_STATE from the controller")
+        q = self.robot_model.from_steps(js.q)
+        guide = self.robot_model.guide_pose(q)
+        g = transform_points(self.T_patient_robot, guide[:3, 3])
+        d = transform_vectors(self.T_patient_robot, guide[:3, 2])
+        tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q))
+        skin = self._skin(g, d)
+        entry = skin if skin is not None else g
+        depth = max(float((tip - entry) @ d), 0.0)
+        return NeedlePrior(entry, d, depth, lateral_sigma_mm=5.0)
+
+    def _skin(self, start: FloatArray, direction: FloatArray) -> FloatArray | None:
+        if self.volume is None:
+            return None
+        return skin_entry(self.volume, start, direction, threshold=self._tissue_thr)
+
+    def _tracker_config(self) -> TrackerConfig:
+        if self.config.tracker is not None:
+            return self.config.tracker
+        from tracker_core.tracking import PlannerConfig
+
+        return TrackerConfig(planner=PlannerConfig(cross_section_mode=self.config.cross_section_mode))  # type: ignore[arg-type]
+
+    def _load_segmenter(self) -> Any:
+        if self._segmenter is None:
+            from tracker_core.segmentation import load_segmenter
+
+            self._segmenter = load_segmenter(self.config.segmenter)
+        return self._segmenter
+
+    def _apply_geometry(self) -> None:
+        """Point the slice groups at what the tracker wants next. When only the refined slice is needed,
+        every group gets the refined plane, so a refined frame arrives with every acquisition."""
+        links, tracker = self.links, self.tracker
+        assert links is not None and tracker is not None
+        acqs = tracker.next_acquisitions()
+        if not acqs:
+            return
+        c = tracker.config
+        wanted: dict[int, tuple[SlicePose, int]] = {}
+        for a in acqs:
+            wanted[a.group] = (a.pose, a.group)
+        if all(a.group == c.refined_group for a in acqs):
+            pose = acqs[0].pose
+            wanted = {g: (pose, c.refined_group) for g in (c.entry_group, c.tip_group, c.refined_group)}
+        for g, (pose, role) in wanted.items():
+            hist = self._assigned.setdefault(g, [])
+            if hist and hist[-1][1] == role and hist[-1][0].allclose(pose, atol=1e-3):
+                continue
+            applied = links.scanner.set_slice_pose(g, pose)
+            hist.append((applied, role))
+            del hist[:-4]
+
+    def _tracker_group(self, frame: ScannerFrame) -> int:
+        """Which tracker role a frame plays: the role of the latest assignment of its group whose plane it
+        shows (frames acquired before a change carry the older plane)."""
+        g = frame.slice_group_index
+        for pose, role in reversed(self._assigned.get(g, [])):
+            same_plane = abs(float(pose.normal @ frame.pose.normal)) > 0.9998 and \
+                abs(float((frame.pose.position - pose.position) @ pose.normal)) < 0.5
+            if same_plane:
+                return role
+        return g
+
+    def _need_links(self) -> _Links:
+        if self.links is None:
+            raise RequestError("not connected")
+        return self.links
+
+    def _need_plan_inputs(self) -> tuple[FloatArray, FloatArray]:
+        if self.T_patient_robot is None:
+            raise RequestError("robot not registered")
+        if self.target_patient is None:
+            raise RequestError("no target")
+        return self.T_patient_robot, self.target_patient
+
+    def _fault(self, ctx: WorkerContext, source: str, reason: str, fatal: bool = True) -> None:
+        ctx.publish(ev.Fault(source=source, reason=reason, fatal=fatal))
+
+    def _end_safely(self, ctx: WorkerContext, source: str, reason: str, fatal: bool = True) -> None:
+        """Stop the robot and the scan, then ABORTED with the reason (nothing recorded is lost)."""
+        links = self.links
+        if fatal:
+            self._fault(ctx, source, reason)
+        if links is not None:
+            try:
+                links.robot.set_state("STOP")
+            except RobotError as exc:
+                log.error("robot STOP failed (%s); sending EMERGENCY", exc)
+                try:
+                    links.robot.emergency()
+                except RobotError as exc2:
+                    self._fault(ctx, "robot", f"robot unreachable for STOP and EMERGENCY: {exc2}")
+            try:
+                links.scanner.stop()
+            except ScannerError as exc:
+                log.warning("scanner stop failed: %s", exc)
+        self.outcome = f"aborted: {reason}"
+        ctx.set_state(State.ABORTED, reason)
+        ctx.publish(ev.ProcedureEnded(outcome=self.outcome, summary=self.summary()))
+
+    def summary(self) -> dict[str, Any]:
+        le = self.last_estimate
+        return {
+            "n_updates": self.n_updates, "n_corrections": self.n_corrections, "n_retractions": self.n_retractions,
+            "final_tip_patient_mm": None if le is None else le.tip_patient,
+            "target_patient_mm": None if self.target_patient is None else self.target_patient.tolist(),
+            "final_tip_to_target_mm": None if le is None else le.tip_to_target_mm,
+            "procedure_time_s": time.time() - self.started_at,
+        }
