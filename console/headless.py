@@ -89,7 +89,8 @@ def _truth(sim: Any) -> dict[str, Any] | None:
     tr = sim.robot.truth()
     return {"tip_patient_mm": np.asarray(tr.tip_patient_mm).tolist(), "q_real": list(tr.q_real),
             "q_believed": list(tr.q_believed),
-            "direction_patient": np.asarray(tr.T_patient_guide[:3, 2]).tolist()}
+            "direction_patient": np.asarray(tr.T_patient_guide[:3, 2]).tolist(),
+            "robot_state": getattr(sim.robot, "state", None)}
 
 
 def lesion_contains(scenario: Scenario, p: Any, margin_mm: float = 0.0) -> bool:
@@ -133,6 +134,7 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
         rep["truth_tip_patient_mm"] = tip.tolist()
         rep["truth_q_real_steps"] = truth["q_real"]
         rep["truth_q_believed_steps"] = truth["q_believed"]
+        rep["robot_state_at_end"] = truth["robot_state"]
         rep["truth_tip_to_target_mm"] = float(np.linalg.norm(tip - np.asarray(scenario.target)))
         rep["truth_tip_in_lesion"] = lesion_contains(scenario, tip)
         if s["final_tip_patient_mm"] is not None:

@@ -34,7 +34,7 @@ def extra_options(args: Any) -> dict[str, str]:
 
 
 def run_trial(scenario: Scenario, *, segmenter: Any = None, keep_events: bool = False,
-              procedure_overrides: dict[str, Any] | None = None) -> RunResult:
+              procedure_overrides: dict[str, Any] | None = None, log_path: Any = None) -> RunResult:
     """One headless procedure on a fresh suite set up from ``scenario``."""
     suite = suite_for_scenario(scenario).start()
     try:
@@ -46,7 +46,8 @@ def run_trial(scenario: Scenario, *, segmenter: Any = None, keep_events: bool = 
                                  acquisition_s=scenario.slice_period_s)
         if procedure_overrides:
             config = replace(config, **procedure_overrides)
-        return run_procedure(config, scenario, sim=suite, segmenter=segmenter, keep_events=keep_events)
+        return run_procedure(config, scenario, sim=suite, segmenter=segmenter, keep_events=keep_events,
+                             log_path=log_path)
     finally:
         suite.stop()
 
