@@ -8,7 +8,6 @@ and tests. Port 0 picks free ports; ``endpoints()`` says where everything listen
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 from dataclasses import dataclass
@@ -32,10 +31,6 @@ log = logging.getLogger(__name__)
 
 #: Below this exposed length (mm) the needle is still inside its guide: nothing to draw.
 MIN_EXPOSED_MM = 0.5
-
-
-class ScenarioError(ValueError):
-    """A scenario file the suite cannot use; the message names the file and the field."""
 
 
 @dataclass
@@ -62,38 +57,6 @@ class SimSuiteConfig:
     """Per-step loss probability of the simulated steppers at nominal pressure (None: the robot TOML's)."""
     step_rate_loaded_hz: float | None = None
     step_rate_unloaded_hz: float | None = None
-
-    def apply_scenario(self, path: str | Path) -> None:
-        """Take the suite's settings from a scenario file: ``seed``, ``needle_gauge`` and a ``scanner``
-        object (``slice_period_s``, ``volume_duration_s``, ``volume_spacing_mm``, ``renderer``). Other
-        keys belong to other parts of the procedure and are left alone."""
-        p = Path(path)
-        try:
-            data = json.loads(p.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ScenarioError(f"{p}: cannot read scenario ({exc.strerror})") from exc
-        except json.JSONDecodeError as exc:
-            raise ScenarioError(f"{p}: not valid JSON (line {exc.lineno}: {exc.msg})") from exc
-        if not isinstance(data, dict):
-            raise ScenarioError(f"{p}: a scenario must be a JSON object")
-        for key in ("seed", "needle_gauge"):
-            if key in data:
-                if not isinstance(data[key], int) or isinstance(data[key], bool):
-                    raise ScenarioError(f"{p}: {key} must be an integer, got {data[key]!r}")
-                setattr(self, key, int(data[key]))
-        sc = data.get("scanner", {})
-        if not isinstance(sc, dict):
-            raise ScenarioError(f"{p}: scanner must be an object")
-        for key in ("slice_period_s", "volume_duration_s", "volume_spacing_mm"):
-            if key in sc:
-                v = sc[key]
-                if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
-                    raise ScenarioError(f"{p}: scanner.{key} must be a positive number, got {v!r}")
-                setattr(self, key, float(v))
-        if "renderer" in sc:
-            if sc["renderer"] not in ("mrsim", "reslice"):
-                raise ScenarioError(f"{p}: scanner.renderer must be 'mrsim' or 'reslice', got {sc['renderer']!r}")
-            self.renderer = sc["renderer"]
 
 
 class RobotWorld:
@@ -216,18 +179,24 @@ class SimSuite:
                 "scanner_certificate": str(self.config.cert_out or self.scanner_cert_path)}
 
 
-def suite_for_scenario(scenario: Any, *, host: str = "127.0.0.1", ports: tuple[int, int, int] = (0, 0, 0)) -> SimSuite:
-    """A (not yet started) suite set up as a ``console.scenario.Scenario`` describes: phantom seed and lesion,
-    needle gauge, stepper skipping and rates, scanner timing. Ports default to free ones."""
+def config_for_scenario(scenario: Any, *, host: str = "127.0.0.1", ports: tuple[int, int, int] = (0, 0, 0),
+                        with_robot: bool = True, cert_out: Path | None = None) -> SimSuiteConfig:
+    """The suite settings a ``console.scenario.Scenario`` describes: phantom seed and lesion, needle gauge,
+    stepper skipping and rates, scanner timing (the scenario file format: docs/scenarios.md)."""
     from tracker_core.mrsim import Lesion
 
     le = scenario.lesion
     lesion = (Lesion.sphere(center_patient=le.center_patient_mm, diameter_mm=le.diameter_mm) if le.kind == "sphere"
               else Lesion.box(center_patient=le.center_patient_mm, size_mm=le.size_mm))
-    cfg = SimSuiteConfig(host=host, scanner_port=ports[0], ws_port=ports[1], robot_port=ports[2],
-                         renderer=scenario.renderer, slice_period_s=scenario.slice_period_s,
-                         volume_duration_s=scenario.volume_duration_s, seed=scenario.seed,
-                         needle_gauge=scenario.needle_gauge, lesion=lesion,
-                         skip_prob_at_nominal=scenario.skip_prob, step_rate_loaded_hz=scenario.step_rate_loaded_hz,
-                         step_rate_unloaded_hz=scenario.step_rate_unloaded_hz)
-    return SimSuite(cfg)
+    return SimSuiteConfig(host=host, scanner_port=ports[0], ws_port=ports[1], robot_port=ports[2],
+                          with_robot=with_robot, cert_out=cert_out,
+                          renderer=scenario.renderer, slice_period_s=scenario.slice_period_s,
+                          volume_duration_s=scenario.volume_duration_s, seed=scenario.seed,
+                          needle_gauge=scenario.needle_gauge, lesion=lesion,
+                          skip_prob_at_nominal=scenario.skip_prob, step_rate_loaded_hz=scenario.step_rate_loaded_hz,
+                          step_rate_unloaded_hz=scenario.step_rate_unloaded_hz)
+
+
+def suite_for_scenario(scenario: Any, *, host: str = "127.0.0.1", ports: tuple[int, int, int] = (0, 0, 0)) -> SimSuite:
+    """A (not yet started) suite set up as ``scenario`` describes; ports default to free ones."""
+    return SimSuite(config_for_scenario(scenario, host=host, ports=ports))

@@ -12,7 +12,8 @@ import sys
 import time
 from pathlib import Path
 
-from console.sim_suite import ScenarioError, SimSuite, SimSuiteConfig
+from console.scenario import ScenarioError, load_scenario
+from console.sim_suite import SimSuite, SimSuiteConfig, config_for_scenario
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -22,7 +23,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-port", type=int, default=18944, help="OpenIGTLink robot controller port (0: free port)")
     p.add_argument("--no-robot", action="store_true", help="serve the scanner only")
     p.add_argument("--cert-out", type=Path, help="write the scanner's self-signed certificate (PEM) here")
-    p.add_argument("--scenario", type=Path, help="scenario JSON (seed, needle_gauge, scanner.{slice_period_s,...})")
+    p.add_argument("--scenario", type=Path, help="scenario file (docs/scenarios.md): phantom, lesion, steppers, timing")
     p.add_argument("--renderer", choices=("mrsim", "reslice"), default=None,
                    help="mrsim (physics, default) or reslice (static volume)")
     p.add_argument("--slice-period", type=float, default=None, help="seconds per 2D slice (default 0.289)")
@@ -30,11 +31,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    cfg = SimSuiteConfig(host=args.host, scanner_port=args.scanner_port, ws_port=args.ws_port,
-                         robot_port=args.robot_port, with_robot=not args.no_robot, cert_out=args.cert_out)
+    ports = (args.scanner_port, args.ws_port, args.robot_port)
+    cfg = SimSuiteConfig(host=args.host, scanner_port=ports[0], ws_port=ports[1], robot_port=ports[2],
+                         with_robot=not args.no_robot, cert_out=args.cert_out)
     if args.scenario is not None:
         try:
-            cfg.apply_scenario(args.scenario)
+            cfg = config_for_scenario(load_scenario(args.scenario), host=args.host, ports=ports,
+                                      with_robot=not args.no_robot, cert_out=args.cert_out)
         except ScenarioError as exc:
             print(f"needle-console sim world: {exc}", file=sys.stderr)
             return 2

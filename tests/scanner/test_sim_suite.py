@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from console.sim_suite import ScenarioError, SimSuite, SimSuiteConfig
+from console.scenario import ScenarioError, load_scenario
+from console.sim_suite import SimSuite, SimSuiteConfig, config_for_scenario
 from tracker_core.geometry import SlicePose
 from tracker_core.scanner import AccessIClient, simulator_licence_path
 
@@ -51,16 +52,21 @@ def test_scanner_draws_the_robots_real_needle_and_fiducials(tmp_path: Path, step
 
 def test_scenario_settings_and_errors(tmp_path: Path) -> None:
     p = tmp_path / "s.json"
-    p.write_text(json.dumps({"seed": 4, "needle_gauge": 18, "scanner": {"slice_period_s": 0.1}, "lesion": {}}))
-    cfg = SimSuiteConfig()
-    cfg.apply_scenario(p)
-    assert (cfg.seed, cfg.needle_gauge, cfg.slice_period_s) == (4, 18, 0.1)
+    p.write_text(json.dumps({"seed": 4, "needle_gauge": 18, "scanner": {"slice_period_s": 0.1},
+                             "lesion": {"kind": "sphere", "center_patient_mm": [5, -10, 0], "diameter_mm": 5},
+                             "robot": {"skip_prob": 0.02}}))
+    cfg = config_for_scenario(load_scenario(p))
+    assert (cfg.seed, cfg.needle_gauge, cfg.slice_period_s, cfg.skip_prob_at_nominal) == (4, 18, 0.1, 0.02)
+    assert np.allclose(cfg.lesion.center_patient, [5, -10, 0])
     p.write_text(json.dumps({"scanner": {"slice_period_s": -1}}))
     with pytest.raises(ScenarioError, match=r"scanner\.slice_period_s"):
-        cfg.apply_scenario(p)
+        load_scenario(p)
+    p.write_text(json.dumps({"scanner": {"slice_perod_s": 1}}))
+    with pytest.raises(ScenarioError, match="unknown key"):
+        load_scenario(p)
     p.write_text("{")
     with pytest.raises(ScenarioError, match="not valid JSON"):
-        cfg.apply_scenario(p)
+        load_scenario(p)
 
 
 def test_sim_world_command_serves_and_writes_its_certificate(tmp_path: Path) -> None:
