@@ -185,6 +185,23 @@ def test_needle_leaving_the_plane_triggers_a_bounded_search_that_finds_it() -> N
     assert isinstance(ev, EstimateEvent) and _tip_error(ev, world) < 1.0
 
 
+def test_a_refined_view_shorter_than_the_tip_cross_section_is_not_taken_as_whole() -> None:
+    """A 2.5° out-of-plane turn hides only the last ~20 % of a 60 mm needle: the length check alone would
+    pass it, but the tip cross-section saw the needle deeper than the refined slice's tip."""
+    world = World([0.0, 0.0, 0.0], [1.0, 0.1, 0.2], 60.0, seed=9)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
+                            prior=_fk_prior(world, 1.0, 1.0))
+    for _ in range(3):
+        _, ev = _step(trk, world)
+    assert isinstance(ev, EstimateEvent) and ev.next_path == "refined_only"
+    n = trk.next_acquisitions()[0].pose.normal
+    world.direction = unit(world.direction + np.tan(np.radians(2.5)) * n)
+    _, ev = _step(trk, world)
+    assert isinstance(ev, MissEvent) and "tip cross-section saw the needle" in ev.reason
+    assert ev.partial is not None and ev.partial.length_mm > 0.6 * 60.0
+    assert [a.purpose for a in trk.next_acquisitions()] == ["search"] * 4
+
+
 def test_roi_gating_drops_a_distractor_that_the_segmenter_ranks_first() -> None:
     world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=4)
     trk = ThreeSliceTracker(ThresholdSegmenter(), tip_offset=ZERO, prior=_fk_prior(world))

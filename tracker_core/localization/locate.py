@@ -183,7 +183,10 @@ def locate_needle(
     if prior is not None:
         ang = float(np.degrees(np.arccos(np.clip(abs(float(axis @ prior.direction_patient)), 0.0, 1.0))))
         d_tip = float(_distance_to_line(tip, prior.entry_patient, prior.direction_patient)[0])
-        terms["prior"] = _term_gauss(ang, PRIOR_ANGLE_SIGMA_DEG) * _term_gauss(d_tip, 2.0 * prior.lateral_sigma_mm)
+        # Depth along the FK direction: skipped insertion steps make a real difference, so the scale is broad.
+        d_depth = abs(float((tip - prior.entry_patient) @ prior.direction_patient) - prior.depth_mm)
+        terms["prior"] = (_term_gauss(ang, PRIOR_ANGLE_SIGMA_DEG) * _term_gauss(d_tip, 2.0 * prior.lateral_sigma_mm)
+                          * _term_gauss(d_depth, 3.0 * prior.lateral_sigma_mm))
     if cross_section_points is not None:
         C = np.asarray(cross_section_points, dtype=np.float64).reshape(-1, 3)
         if C.shape[0] > 0:
