@@ -283,3 +283,31 @@ def test_bad_calls_are_refused() -> None:
         ThreeSliceTracker(object())  # type: ignore[arg-type]
     with pytest.raises(TrackerError, match="distinct"):
         TrackerConfig(entry_group=1, tip_group=1)
+
+
+def test_round_robin_scanner_with_all_groups_kept_set_from_planned_poses() -> None:
+    """A scanner that cycles groups 0, 1, 2 on its own; the caller re-sets all three geometries from
+    ``planned_poses()`` after each frame, which takes effect one acquisition later."""
+    world = World([15.0, -25.0, 5.0], [-0.4, 1.0, -0.3], 25.0, seed=10)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), tip_offset=ZERO, prior=_fk_prior(world))
+    geometry = trk.planned_poses()
+    assert set(geometry) == {0, 1, 2} and all(p.is_access_i_conforming() for p in geometry.values())
+    in_flight: tuple[tuple[int, np.ndarray, np.ndarray, float], np.ndarray] | None = None
+    errors, kinds = [], []
+    for k in range(24):
+        group = k % 3
+        frame = ((group, *world.acquire(Acquisition(group, geometry[group], "refined"))), world.tip.copy())
+        if in_flight is not None:
+            ev = trk.on_frame(*in_flight[0])
+            kinds.append(None if ev is None else ev.kind)
+            if isinstance(ev, EstimateEvent):  # scored against the tip when that frame was acquired
+                errors.append(float(np.linalg.norm(ev.estimate.tip_patient - in_flight[1])))
+        geometry = trk.planned_poses()
+        in_flight = frame
+        if k % 3 == 2:
+            world.depth += 2.0
+            p = _fk_prior(world)
+            trk.update_prior(NeedlePrior(p.entry_patient, p.direction_patient, world.depth))
+    assert kinds.count("axis") >= 4 and len(errors) >= 6
+    assert max(errors[1:]) < 1.5
+    assert float(np.mean(errors[1:])) < 1.0

@@ -30,14 +30,15 @@ class _ArtifactMaskSegmenter:
     """The simulator's artifact mask of the frame just rendered, as a single detection."""
 
     def __init__(self) -> None:
+        from tracker_core.segmentation import Detection  # imported here, not per frame (it loads torch)
+
+        self._detection = Detection
         self.mask: np.ndarray | None = None
 
     def segment(self, image: np.ndarray, kind: str) -> list[Any]:
-        from tracker_core.segmentation import Detection
-
         if self.mask is None or not self.mask.any():
             return []
-        return [Detection(self.mask, 0.9, kind)]
+        return [self._detection(self.mask, 0.9, kind)]
 
 
 def run_trials(n_trials: int = 6, seed: int = 0, segmenter: str = "artifact") -> dict[str, Any]:
@@ -118,6 +119,22 @@ def run_trials(n_trials: int = 6, seed: int = 0, segmenter: str = "artifact") ->
                                                 for r in tr["estimates"]])) if tip else None,
     }
     return {"trials": trials, "summary": summary}
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """The bench interface (``console.bench``): ``args.quick``, ``args.seed``, ``args.extra`` (KEY=VALUE:
+    ``trials``, ``segmenter``) → ``{"trials": [...], "summary": {...}}``."""
+    opts: dict[str, str] = {}
+    for kv in getattr(args, "extra", None) or []:
+        if "=" not in kv:
+            raise SystemExit(f"bench tracking-core: option {kv!r} is not KEY=VALUE")
+        k, v = kv.split("=", 1)
+        opts[k.strip()] = v.strip()
+    n = int(opts.get("trials", "3" if getattr(args, "quick", False) else "16"))
+    seg = opts.get("segmenter", "artifact")
+    if seg not in ("artifact", "classical", "default"):
+        raise SystemExit(f"bench tracking-core: segmenter must be artifact|classical|default, got {seg!r}")
+    return run_trials(n, int(getattr(args, "seed", 0) or 0), seg)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
