@@ -21,6 +21,9 @@ from .needle_types import LocalizationError
 #: Fewest mask pixels a line is fitted to.
 MIN_PIXELS = 4
 
+#: Half-width of the end-walk band as a fraction of the artifact's median width.
+BAND_FRACTION = 0.5
+
 
 @dataclass(frozen=True)
 class MaskLine:
@@ -204,7 +207,7 @@ def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayL
     width = float(np.median(smax - smin)) + px
 
     # Run-length walk in a band of half-width h around the line; occupancy o(t) in 0..1.
-    h = max(0.5 * px, 0.5 * width)
+    h = max(0.5 * px, BAND_FRACTION * width)
     dt = 0.25 * px
     gap = 3.0 * px if max_gap_mm is None else float(max_gap_mm)
     t_lo, t_hi = float(t.min()) - 2.0 * px, float(t.max()) + 2.0 * px
