@@ -60,3 +60,18 @@ def test_blob_on_flat_background_and_empty_image() -> None:
     assert detect_blobs(np.zeros((100, 100)), 8.0) == []
     with pytest.raises(ValueError, match="2D"):
         detect_blobs(np.zeros((4, 4, 4)), 3.0)
+
+
+def test_small_ball_overlapping_the_rim_does_not_pull_the_centre() -> None:
+    yy, xx = np.mgrid[0:120, 0:140].astype(float)
+
+    def chord(u: float, v: float, r: float, amp: float) -> np.ndarray:
+        return amp * np.sqrt(np.clip(r * r - (xx - u) ** 2 - (yy - v) ** 2, 0, None))
+
+    img = 0.5 + chord(70.3, 60.6, 13.0, 0.25) + chord(70.3 + 15.0, 60.6 + 3.0, 5.0, 0.25)
+    img += np.random.default_rng(0).normal(0, 0.01, img.shape)
+    big = [b for b in detect_blobs(img, 13.0) if b.radius_px > 9]
+    assert len(big) == 1
+    assert abs(big[0].u - 70.3) < 0.1 and abs(big[0].v - 60.6) < 0.1
+    centroid_only = next(b for b in detect_blobs(img, 13.0, fit_model=False) if b.radius_px > 9)
+    assert abs(centroid_only.u - 70.3) > 0.2  # what the cross-check protects against

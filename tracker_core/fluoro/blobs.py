@@ -75,12 +75,15 @@ def detect_blobs(
     num_scales: int = 9,
     min_isotropy: float = 0.5,
     max_blobs: int = 40,
+    fit_model: bool = True,
 ) -> list[Blob]:
     """LoG blobs of radius ``radius_px·(1 ± radius_tol)`` in an attenuation image (bright blobs).
 
     ``roi`` = (u0, v0, u1, v1), half-open, limits the search. ``downsample`` (default: so that the radius
     is ≥ 6 px) bins the image for the scale search; centres are refined at full resolution.
     ``min_contrast`` is in line-integral units (a 5 mm steel ball gives ~2–4).
+    ``fit_model`` cross-checks each centroid with a robust fit of the projected-sphere profile
+    (:func:`fit_sphere_profile`) and takes the fit where they disagree (another object overlapping the rim).
     Returns blobs sorted by response, strongest first.
     """
     img = np.asarray(attenuation, dtype=np.float64)
@@ -125,6 +128,12 @@ def detect_blobs(
             continue
         uc, vc = u0 + (x + 0.5) * f - 0.5, v0 + (y + 0.5) * f - 0.5
         refined = refine_center(img, (uc, vc), radius_px)
+        if refined is not None and fit_model:
+            # the centroid is the most precise estimate on a clean background; where the robust profile fit
+            # disagrees by more than the fit's own noise, something overlaps the rim: trust the fit
+            fitted = fit_sphere_profile(img, refined[0], radius_px)
+            if fitted is not None and math.dist(fitted[0], refined[0]) > max(0.1, 0.01 * radius_px):
+                refined = fitted
         if refined is None:
             continue
         (ur, vr), contrast = refined
@@ -218,3 +227,85 @@ def snap_to_blob(
     if contrast <= 0 or math.hypot(u - p[0], v - p[1]) > lim:
         return None
     return np.array([u, v])
+
+
+def fit_sphere_profile(img: FloatArray, uv: tuple[float, float], radius_px: float
+                       ) -> tuple[tuple[float, float], float] | None:
+    """Sub-pixel centre by fitting ``A·√(R² − ρ²) + plane`` (a projected sphere's chord profile) robustly.
+
+    Pixels that the model cannot explain (another blob overlapping the rim, an edge) are down-weighted
+    by soft-L1 weights in an iteratively reweighted, damped Gauss-Newton fit with the analytic Jacobian.
+    Returns ((u, v), contrast), or None when the fit fails or wanders more than half a radius away.
+    """
+    H, W = img.shape
+    u0, v0 = float(uv[0]), float(uv[1])
+    half = math.ceil(1.7 * radius_px) + 1
+    iu, iv = round(u0), round(v0)
+    ua, ub, va, vb = max(0, iu - half), min(W, iu + half + 1), max(0, iv - half), min(H, iv + half + 1)
+    if ub - ua < 7 or vb - va < 7:
+        return None
+    patch = img[va:vb, ua:ub].ravel()
+    vv, uu = np.mgrid[va:vb, ua:ub]
+    uu_f, vv_f = uu.ravel().astype(np.float64), vv.ravel().astype(np.float64)
+    ring = np.hypot(uu_f - u0, vv_f - v0) > 1.3 * radius_px
+    b0 = float(np.median(patch[ring])) if ring.any() else float(np.min(patch))
+    peak = float(np.max(patch)) - b0
+    x0 = np.array([u0, v0, radius_px, max(peak, 1e-3) / max(radius_px, 1e-3), b0, 0.0, 0.0])
+
+    def model_and_jac(x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        du, dv = uu_f - x[0], vv_f - x[1]
+        c = np.sqrt(np.clip(x[2] * x[2] - du * du - dv * dv, 0.0, None))
+        f = x[3] * c + x[4] + x[5] * du + x[6] * dv
+        inside = c > 0
+        cs = np.where(inside, np.maximum(c, 0.5), 1.0)
+        J = np.empty((patch.size, 7))
+        J[:, 0] = np.where(inside, x[3] * du / cs, 0.0) - x[5]
+        J[:, 1] = np.where(inside, x[3] * dv / cs, 0.0) - x[6]
+        J[:, 2] = np.where(inside, x[3] * x[2] / cs, 0.0)
+        J[:, 3] = c
+        J[:, 4] = 1.0
+        J[:, 5] = du
+        J[:, 6] = dv
+        return np.asarray(f, dtype=np.float64), J
+
+    noise = float(np.median(np.abs(np.diff(patch[ring])))) if ring.sum() > 2 else 0.05
+    s_robust = 3.0 * max(noise, 1e-3)
+    # iteratively reweighted Gauss-Newton with Levenberg damping (soft-L1 weights), 7×7 normal equations
+    x = x0.copy()
+    lam = 1e-3
+    f, J = model_and_jac(x)
+    r = f - patch
+    w = 1.0 / np.sqrt(1.0 + (r / s_robust) ** 2)
+    cost = float(np.sum(w * r * r))
+    ok = False
+    for _ in range(40):
+        JW = J * w[:, None]
+        Hm = JW.T @ J
+        g = JW.T @ r
+        try:
+            step = np.linalg.solve(Hm + lam * np.diag(np.diag(Hm) + 1e-12), -g)
+        except np.linalg.LinAlgError:
+            return None
+        xn = x + step
+        if not (0.2 * radius_px < xn[2] < 2.0 * radius_px):
+            lam *= 10.0
+            continue
+        fn, Jn = model_and_jac(xn)
+        rn = fn - patch
+        wn = 1.0 / np.sqrt(1.0 + (rn / s_robust) ** 2)
+        cn = float(np.sum(wn * rn * rn))
+        if cn < cost:
+            x, J, r, w, cost = xn, Jn, rn, wn, cn
+            lam = max(lam / 3.0, 1e-7)
+            if float(np.max(np.abs(step[:2]))) < 1e-4:
+                ok = True
+                break
+        else:
+            lam *= 5.0
+            if lam > 1e6:
+                ok = True
+                break
+    wandered = math.hypot(x[0] - u0, x[1] - v0) > 0.5 * radius_px
+    if not ok or wandered or not (0.5 * radius_px < x[2] < 1.5 * radius_px):
+        return None
+    return (float(x[0]), float(x[1])), float(x[3] * x[2])
