@@ -177,6 +177,8 @@ class ProcedureWorker:
         if req is not None:
             self._handle(req)
             did = True
+            if self._queue.empty():
+                self._idle.set()  # every queued request handled (background tracking may go on)
         self._settle_emergency()
         if self.state in (State.TRACKING,):
             try:
@@ -210,7 +212,8 @@ class ProcedureWorker:
                 time.sleep(self._idle_wait_s if self.state is not State.TRACKING else 0.0)
 
     def wait_until_idle(self, timeout: float = 30.0) -> bool:
-        """Block until the queue is drained (tests); True if idle within ``timeout``."""
+        """Block until every submitted request has been handled (tracking may still be running);
+        True if so within ``timeout``."""
         if self.synchronous:
             return True
         deadline = time.monotonic() + timeout
