@@ -45,7 +45,8 @@ def test_scanner_disconnect_stops_the_robot_and_logs_why(tmp_path, classical_seg
 
 
 def test_lost_frames_end_the_procedure(tmp_path, classical_segmenter):
-    report, records = _run(tmp_path, classical_segmenter, FaultSpec("drop_frames", after_state="tracking", params={"count": 500}))
+    report, records = _run(tmp_path, classical_segmenter,
+                           FaultSpec("drop_frames", after_state="tracking", params={"count": 500}))
     _assert_ended_safely(report, records, ("scanner", "frame"))
     assert report["robot_state_at_end"] in ("STOP", "EMERGENCY")
 
