@@ -1,6 +1,7 @@
 """Measure the tracker core on simulated insertions: tip/axis error per estimate and processing time.
 
-``python -m tracker_core.tracking.measure [--trials 6] [--segmenter artifact|classical|default] [--out F.json]``
+``python -m tracker_core.tracking.measure [--trials 6] [--segmenter artifact|classical|default] [--out F.json]``;
+``python -m tracker_core.tracking.measure --localisation``: the single-slice held-out localisation accuracy.
 
 Each trial: a random needle in the mrsim breast phantom (14G, 1.5 T, the lesion region as target), a
 kinematic prior off by a few mm and degrees (as skipped steps leave it), an insertion in 6 mm steps from
@@ -121,6 +122,36 @@ def run_trials(n_trials: int = 6, seed: int = 0, segmenter: str = "artifact") ->
     return {"trials": trials, "summary": summary}
 
 
+def localisation_accuracy(seed: int = 999, n_per_cell: int = 6,
+                          angles_deg: Sequence[float] = (10, 20, 30, 40, 50, 60, 70, 80, 90)) -> dict[str, Any]:
+    """Single refined slices through held-out needles (every readout relation): the shipped table's
+    corrected tip error (along and across the needle, mm) per angle to B0, and the uncorrected one."""
+    from tracker_core.localization import TipOffsetTable
+
+    from .tip_offset_calibration import collect_offset_samples
+
+    samples = collect_offset_samples(angles_deg=[float(a) for a in angles_deg], n_per_cell=n_per_cell, seed=seed)
+    table = TipOffsetTable.load()
+    per: dict[float, list[float]] = {}
+    raw: list[float] = []
+    for smp in samples:
+        off = table.lookup(smp.angle_deg, smp.readout)
+        lat = smp.lateral_offset_mm - (off["lateral_offset_mm"] if smp.readout == "across" else 0.0)
+        per.setdefault(smp.angle_deg, []).append(float(np.hypot(smp.tip_offset_mm - off["tip_offset_mm"], lat)))
+        raw.append(float(np.hypot(smp.tip_offset_mm, smp.lateral_offset_mm)))
+    allv = np.concatenate([np.asarray(v) for v in per.values()])
+    return {
+        "trials": [{"angle_to_b0_deg": th, "tip_error_mm": v} for th, v in per.items()],
+        "summary": {
+            "n_slices": int(allv.size),
+            "tip_error_mm_mean": float(allv.mean()), "tip_error_mm_median": float(np.median(allv)),
+            "uncorrected_tip_error_mm_mean": float(np.mean(raw)),
+            "by_angle_deg": {str(th): {"mean": float(np.mean(v)), "median": float(np.median(v))}
+                             for th, v in per.items()},
+        },
+    }
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The bench interface (``console.bench``): ``args.quick``, ``args.seed``, ``args.extra`` (KEY=VALUE:
     ``trials``, ``segmenter``) → ``{"trials": [...], "summary": {...}}``."""
@@ -142,9 +173,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--trials", type=int, default=6)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--segmenter", choices=("artifact", "classical", "default"), default="artifact")
+    p.add_argument("--localisation", action="store_true",
+                   help="instead: single-slice localisation accuracy on held-out needles (seed 999 unless --seed)")
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
-    rep = run_trials(a.trials, a.seed, a.segmenter)
+    rep = localisation_accuracy(seed=a.seed or 999) if a.localisation else run_trials(a.trials, a.seed, a.segmenter)
     text = json.dumps(rep, indent=2)
     if a.out:
         with open(a.out, "w") as f:
