@@ -12,6 +12,7 @@ Extra options (KEY=VALUE): ``n=600`` test slices (``--quick``: 60), ``weights=PA
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -46,24 +47,32 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     images, kinds, masks = list(ds.images), ds.kinds, list(ds.masks)
     unet = evaluate_segmenter(seg, images, kinds, masks)
     classical = evaluate_segmenter(ClassicalSegmenter(), images, kinds, masks)
-    # Steady-state timing of the whole .segment() call and of the network alone, one slice at a time.
+    # Steady-state timing of the whole .segment() call and of the network alone, one slice at a time,
+    # interleaving 2 and 1 torch threads so both see the same machine load.
     runs = int(ex.get("timing_runs", 50 if quick else 200))
-    seg_ms, fwd_ms = [], []
+    seg_ms: dict[int, list[float]] = {threads: [], 1: []}
+    fwd_ms: dict[int, list[float]] = {threads: [], 1: []}
     x = torch.zeros(1, 1, *ds.images.shape[1:]).contiguous(memory_format=torch.channels_last)
     for i in range(runs):
         img = images[i % len(images)]
-        t0 = time.perf_counter()
-        seg.segment(img, kinds[i % len(images)])
-        seg_ms.append(1e3 * (time.perf_counter() - t0))
-        with torch.inference_mode():
+        for nt in (threads, 1):
+            torch.set_num_threads(nt)
             t0 = time.perf_counter()
-            seg._net(x)
-            fwd_ms.append(1e3 * (time.perf_counter() - t0))
+            seg.segment(img, kinds[i % len(images)])
+            seg_ms[nt].append(1e3 * (time.perf_counter() - t0))
+            with torch.inference_mode():
+                t0 = time.perf_counter()
+                seg._net(x)
+                fwd_ms[nt].append(1e3 * (time.perf_counter() - t0))
+    torch.set_num_threads(threads)
     summary: dict[str, Any] = unet.summary()
-    summary["inference_ms_median"] = round(float(np.median(seg_ms)), 3)
-    summary["inference_ms_p95"] = round(float(np.percentile(seg_ms, 95)), 3)
+    summary["inference_ms_median"] = round(float(np.median(seg_ms[threads])), 3)
+    summary["inference_ms_p95"] = round(float(np.percentile(seg_ms[threads], 95)), 3)
+    summary["inference_ms_median_1thread"] = round(float(np.median(seg_ms[1])), 3)
     summary["inference_ms_median_first_pass"] = unet.summary()["inference_ms_median"]
-    summary["forward_ms_median"] = round(float(np.median(fwd_ms)), 3)
+    summary["forward_ms_median"] = round(float(np.median(fwd_ms[threads])), 3)
+    summary["forward_ms_median_1thread"] = round(float(np.median(fwd_ms[1])), 3)
+    summary["load_average_1min"] = round(os.getloadavg()[0], 2)
     summary.update(classical.summary(prefix="classical_"))
     summary.update({"n_slices": len(ds), "n_axial": kinds.count("axial"), "n_refined": kinds.count("refined"),
                     "n_needle_free": int(sum(1 for m in masks if not m.any())), "torch_threads": threads,

@@ -20,10 +20,15 @@ import torch
 
 from tracker_core.segmentation import (
     ClassicalSegmenter,
+    EvalSample,
+    NeedleSegmenter,
     NeedleUNet,
+    coco_map,
     count_parameters,
     evaluate_segmenter,
+    instances_from_probability,
     load_needle_segmenter,
+    load_weights,
     normalize_image,
     save_weights,
 )
@@ -49,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache-dir", default=str(REPO / "out" / "segmentation"), help="where the .npz data goes")
     p.add_argument("--out", default=None, help="output folder (default static/models; smoke: out/segmentation/smoke)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pos-weight", type=float, default=1.0, help="BCE weight of needle pixels")
+    p.add_argument("--init", default=None, help="continue training from this weight file (same architecture)")
     p.add_argument("--smoke", action="store_true", help="a tiny run: 24/8/8 slices, 1 epoch, a 2-level net")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -60,13 +67,39 @@ def _arrays(ds: SyntheticSet) -> SegmentationArrays:
 
 def _val_score(ds: SyntheticSet):  # type: ignore[no-untyped-def]
     def score(model: NeedleUNet) -> float:
-        from tracker_core.segmentation import NeedleSegmenter
-
         rep = evaluate_segmenter(NeedleSegmenter(model), list(ds.images), ds.kinds, list(ds.masks))
         vals = [rep.coco[k]["map50_95"] for k in rep.coco]
         log.info("val %s", rep.summary())
         return float(np.mean(vals)) if vals else 0.0
     return score
+
+
+THRESHOLD_GRID = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+
+
+def calibrate_thresholds(seg: NeedleSegmenter, ds: SyntheticSet) -> tuple[dict[str, float], dict[str, object]]:
+    """Per-kind probability threshold maximising COCO mAP50 + mAP50-95 on the validation split."""
+    probs = [seg.probability(im, k) for im, k in zip(ds.images, ds.kinds, strict=True)]
+    best: dict[str, float] = {}
+    table: dict[str, object] = {}
+    for kind in ("axial", "refined"):
+        idx = [i for i, k in enumerate(ds.kinds) if k == kind]
+        if not idx or not any(ds.masks[i].any() for i in idx):
+            continue
+        rows = []
+        for thr in THRESHOLD_GRID:
+            samples = []
+            for i in idx:
+                dets = instances_from_probability(probs[i], kind, thr, seg.min_area_px, seg.group_px)
+                gt = ds.masks[i]
+                samples.append(EvalSample(kind, tuple(gt.shape), [gt] if gt.any() else [],  # type: ignore[arg-type]
+                                          [d.mask for d in dets], [d.score for d in dets]))
+            r = coco_map(samples)[kind]
+            rows.append({"threshold": thr, "map50": round(r["map50"], 4), "map50_95": round(r["map50_95"], 4)})
+        pick = max(rows, key=lambda row: (row["map50"] + row["map50_95"], -abs(float(row["threshold"]) - 0.5)))
+        best[kind] = float(pick["threshold"])
+        table[kind] = rows
+    return best, table
 
 
 def _card_md(card: dict[str, object]) -> str:
@@ -129,12 +162,21 @@ def main(args: argparse.Namespace) -> int:
     val_ds = cached_set("val", n_val, cache, workers=args.workers, progress=progress)
     test_ds = cached_set("test", n_test, cache, workers=args.workers, progress=progress)
     t_data = time.perf_counter() - t0
+    init_state = None
+    if args.init:
+        init_net, _ = load_weights(args.init)
+        init_state, channels = init_net.state_dict(), init_net.config.channels
     cfg = TrainConfig(epochs=epochs, batch_size=args.batch_size, lr=args.lr, crop=args.crop or None,
-                      seed=args.seed, threads=args.threads, channels=channels, max_minutes=args.minutes)
+                      seed=args.seed, threads=args.threads, channels=channels, max_minutes=args.minutes,
+                      init_state=init_state, pos_weight=args.pos_weight)
+    previous = None
+    if args.init and (Path(args.init).parent / "model_card.json").is_file():
+        previous = json.loads((Path(args.init).parent / "model_card.json").read_text()).get("training")
     result = train(_arrays(train_ds), cfg, val_fn=_val_score(val_ds), progress=progress)
-    weights = save_weights(out / "needle_unet.pt", result.model, meta={
+    kind_thresholds, calibration = calibrate_thresholds(NeedleSegmenter(result.model), val_ds)
+    weights = save_weights(out / "needle_unet.pt", result.model, kind_thresholds=kind_thresholds, meta={
         "trained_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "best_epoch": result.best_epoch,
-        "n_train": n_train, "smoke": bool(args.smoke)})
+        "n_train": n_train, "smoke": bool(args.smoke), "initialised_from": args.init})
     seg = load_needle_segmenter(weights, num_threads=args.threads)
     scores: dict[str, dict[str, dict[str, float]]] = {}
     for split, ds in (("val", val_ds), ("test", test_ds)):
@@ -147,14 +189,17 @@ def main(args: argparse.Namespace) -> int:
         (cache / f"{split}_{len(ds)}_coco.json").write_text(json.dumps(ds.to_coco()))
     card: dict[str, object] = {
         "file": weights.name, "file_bytes": weights.stat().st_size, "channels": list(channels),
-        "n_parameters": count_parameters(result.model), "threshold": seg.threshold, "group_px": seg.group_px,
+        "n_parameters": count_parameters(result.model), "threshold": seg.kind_thresholds or seg.threshold,
+        "threshold_calibration_val": calibration, "group_px": seg.group_px,
         "data": {"train": n_train, "val": n_val, "test": n_test, "generation_s": round(t_data, 1),
                  "kinds_train": {k: train_ds.kinds.count(k) for k in ("axial", "refined")},
                  "needle_free_train": int(sum(1 for m in train_ds.masks if not m.any()))},
         "splits": split_ranges_dict(),
         "training": {"epochs_run": len(result.history), "best_epoch": result.best_epoch,
-                     "seconds": round(result.seconds, 1), "config": {k: (list(v) if isinstance(v, tuple) else v)
-                                                                     for k, v in vars(cfg).items()},
+                     "seconds": round(result.seconds, 1),
+                     "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()
+                                if k != "init_state"},
+                     "initialised_from": args.init, "previous_training": previous,
                      "history": result.history, "loss": "BCE + soft Dice (per kind, pooled over the batch)",
                      "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
                      "augmentation": "flips, transposes, crops, gamma"},

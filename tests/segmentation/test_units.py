@@ -156,9 +156,11 @@ def test_weights_round_trip_and_fused_inference_matches_training_graph(tmp_path:
                 assert m.running_mean is not None and m.running_var is not None
                 m.running_mean.uniform_(-0.5, 0.5)
                 m.running_var.uniform_(0.5, 2.0)
-    path = save_weights(tmp_path / "w.pt", model, threshold=0.4, meta={"note": "test"})
+    path = save_weights(tmp_path / "w.pt", model, threshold=0.4, meta={"note": "test"},
+                        kind_thresholds={"axial": 0.25})
     seg = load_needle_segmenter(path, num_threads=None)
     assert seg.threshold == pytest.approx(0.4) and seg.meta["note"] == "test"
+    assert seg.kind_thresholds == {"axial": 0.25}
     img = (texture(1, (61, 53)) * 3000).astype(np.uint16)  # not a multiple of 4: padded, then cropped
     prob = seg.probability(img, "refined")
     model.eval()
@@ -206,6 +208,11 @@ def test_weights_that_do_not_fit_the_declared_architecture_are_refused(tmp_path:
     torch.save(blob, tmp_path / "heads.pt")
     with pytest.raises(SegmenterError, match="output"):
         load_segmenter(tmp_path / "heads.pt", num_threads=None)
+    blob = torch.load(p, weights_only=True)
+    blob["kind_thresholds"] = {"axial": 1.5}
+    torch.save(blob, tmp_path / "thr.pt")
+    with pytest.raises(SegmenterError, match="kind_thresholds"):
+        load_segmenter(tmp_path / "thr.pt", num_threads=None)
     blob = torch.load(p, weights_only=True)
     next(iter(v for k, v in blob["state_dict"].items() if k.endswith("weight")))[0] = float("nan")
     torch.save(blob, tmp_path / "nan.pt")

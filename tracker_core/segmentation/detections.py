@@ -73,10 +73,8 @@ def instances_from_probability(prob: NDArray[np.floating], kind: Kind, threshold
     idx = np.arange(1, n + 1)
     areas = ndimage.sum_labels(fg, labels, idx)
     means = ndimage.mean(prob, labels, idx)
-    dets: list[Detection] = []
-    for lab, area, mean in zip(idx, areas, means, strict=True):
-        if area < min_area_px:
-            continue
-        dets.append(Detection(mask=labels == lab, score=float(np.clip(mean, 0.0, 1.0)), kind=kind))
-    dets.sort(key=lambda d: (-d.score, -d.area_px))
-    return dets[:max_instances]
+    keep = [(float(np.clip(m, 0.0, 1.0)), int(a), int(lab)) for lab, a, m in zip(idx, areas, means, strict=True)
+            if a >= min_area_px]
+    keep.sort(key=lambda t: (-t[0], -t[1]))
+    # Masks only for the instances returned (a noisy map can have hundreds of components).
+    return [Detection(mask=labels == lab, score=sc, kind=kind) for sc, _, lab in keep[:max_instances]]

@@ -13,6 +13,7 @@ the file and what is wrong.
 
 from __future__ import annotations
 
+import copy
 import pickle
 import zipfile
 from pathlib import Path
@@ -77,14 +78,18 @@ class NeedleSegmenter:
     """The learned segmenter: :class:`NeedleUNet` → per-kind probability → connected components."""
 
     def __init__(self, model: NeedleUNet, threshold: float = 0.5, min_area_px: int = 3, group_px: int = 2,
-                 name: str = "needle-unet", meta: dict[str, object] | None = None) -> None:
+                 name: str = "needle-unet", meta: dict[str, object] | None = None,
+                 kind_thresholds: dict[str, float] | None = None) -> None:
         self.name = name
         self.config = model.config
         self.threshold = float(threshold)
+        #: Per-kind probability thresholds (calibrated on the validation split); ``threshold`` otherwise.
+        self.kind_thresholds = {check_kind(k): float(v) for k, v in (kind_thresholds or {}).items()}
         self.min_area_px = int(min_area_px)
         self.group_px = int(group_px)
         self.meta = dict(meta or {})
-        self._net = _fuse(model).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+        # A fused copy: the caller's model (e.g. the one being trained) is left as it is.
+        self._net = _fuse(copy.deepcopy(model)).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def probability(self, image: object, kind: str) -> NDArray[np.float32]:
         """Per-pixel needle probability (rows, columns) for ``kind``; the image may be any numeric dtype."""
@@ -105,14 +110,15 @@ class NeedleSegmenter:
                 threshold: float | None = None) -> list[Detection]:
         """Needle detections in ``image`` for ``kind``, best first (see module doc)."""
         prob = self.probability(image, kind)
-        dets = instances_from_probability(prob, kind, self.threshold if threshold is None else threshold,
-                                          self.min_area_px, self.group_px)
+        thr = self.kind_thresholds.get(kind, self.threshold) if threshold is None else threshold
+        dets = instances_from_probability(prob, kind, thr, self.min_area_px, self.group_px)
         return roi.filter(dets) if roi is not None else dets
 
 
 # ---------------------------------------------------------------------------------------------- weight files
 def save_weights(path: str | Path, model: NeedleUNet, threshold: float = 0.5, min_area_px: int = 3,
-                 group_px: int = 2, meta: dict[str, object] | None = None) -> Path:
+                 group_px: int = 2, meta: dict[str, object] | None = None,
+                 kind_thresholds: dict[str, float] | None = None) -> Path:
     """Write a weight file that :func:`load_segmenter` reads (float32 state dict + plain metadata)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -120,7 +126,8 @@ def save_weights(path: str | Path, model: NeedleUNet, threshold: float = 0.5, mi
              for k, v in model.state_dict().items()}
     torch.save({"format": WEIGHTS_FORMAT, "format_version": WEIGHTS_FORMAT_VERSION,
                 "config": model.config.to_dict(), "state_dict": state, "threshold": float(threshold),
-                "min_area_px": int(min_area_px), "group_px": int(group_px), "meta": dict(meta or {})}, p)
+                "min_area_px": int(min_area_px), "group_px": int(group_px), "meta": dict(meta or {}),
+                "kind_thresholds": {k: float(v) for k, v in (kind_thresholds or {}).items()}}, p)
     return p
 
 
@@ -165,6 +172,10 @@ def load_weights(path: str | Path) -> tuple[NeedleUNet, dict[str, object]]:
     thr = blob.get("threshold", 0.5)
     if not isinstance(thr, float) or not 0.0 < thr < 1.0:
         raise SegmenterError(f"{p}: 'threshold' must be a float in (0, 1), got {thr!r}")
+    kt = blob.get("kind_thresholds", {})
+    if not isinstance(kt, dict) or not all(k in KINDS and isinstance(v, float) and 0.0 < v < 1.0
+                                           for k, v in kt.items()):
+        raise SegmenterError(f"{p}: 'kind_thresholds' must map {list(KINDS)} to floats in (0, 1), got {kt!r}")
     return model.eval(), blob
 
 
@@ -194,5 +205,6 @@ def load_needle_segmenter(path: str | Path | None = None, num_threads: int | Non
     thr = blob["threshold"]
     assert isinstance(thr, float)  # checked in load_weights
     return NeedleSegmenter(model, threshold=thr, min_area_px=min_area, group_px=group,
-                           name=f"needle-unet ({p.name})", meta=meta if isinstance(meta, dict) else None)
+                           name=f"needle-unet ({p.name})", meta=meta if isinstance(meta, dict) else None,
+                           kind_thresholds=blob.get("kind_thresholds") or None)  # type: ignore[arg-type]
 

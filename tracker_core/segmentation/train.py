@@ -60,9 +60,13 @@ class TrainConfig:
     crop: int | None = 128
     """Side of the random training crop (pixels, a multiple of the model's), None for whole slices."""
     dice_weight: float = 1.0
+    pos_weight: float = 1.0
+    """BCE weight of needle pixels (> 1 against the under-confidence tiny cross-sections cause)."""
     seed: int = 0
     threads: int = 2
     channels: tuple[int, ...] = (8, 16, 32, 48)
+    init_state: dict[str, torch.Tensor] | None = None
+    """Start from these weights (a state dict of the same architecture) instead of a fresh init."""
     max_minutes: float | None = None
     """Wall-clock budget: the LR schedule anneals over it and training stops when it is spent."""
 
@@ -101,11 +105,11 @@ def _augment(x: NDArray[np.float32], y: NDArray[np.bool_], rng: np.random.Genera
     return np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(y)
 
 
-def loss_fn(logits: torch.Tensor, target: torch.Tensor, kinds: torch.Tensor, dice_weight: float = 1.0
-            ) -> torch.Tensor:
+def loss_fn(logits: torch.Tensor, target: torch.Tensor, kinds: torch.Tensor, dice_weight: float = 1.0,
+            pos_weight: float = 1.0) -> torch.Tensor:
     """BCE over the sample's own head plus a soft Dice per kind over the batch (pooled, so empty slices count)."""
     sel = logits.gather(1, kinds.view(-1, 1, 1, 1).expand(-1, 1, *logits.shape[2:]))[:, 0]
-    bce = functional.binary_cross_entropy_with_logits(sel, target)
+    bce = functional.binary_cross_entropy_with_logits(sel, target, pos_weight=torch.tensor(float(pos_weight)))
     p = torch.sigmoid(sel)
     dice_terms = []
     for k in range(len(KINDS)):
@@ -127,6 +131,8 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     model = NeedleUNet(UNetConfig(channels=tuple(cfg.channels)))
+    if cfg.init_state is not None:
+        model.load_state_dict(cfg.init_state)
     if cfg.crop is not None and cfg.crop % model.config.multiple:
         raise ValueError(f"crop {cfg.crop} must be a multiple of {model.config.multiple}")
     model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
@@ -140,7 +146,7 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
         # learning rate has annealed by the time it is spent, however loaded the machine is.
         frac = step / total_steps if budget_s is None else max(step / total_steps, elapsed_s / budget_s)
         frac = min(1.0, frac)
-        warm = min(1.0, (step + 1) / max(1, int(0.05 * total_steps)))
+        warm = 1.0 if cfg.init_state is not None else min(1.0, (step + 1) / max(1, int(0.05 * total_steps)))
         return cfg.lr * warm * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
     step = 0
@@ -164,7 +170,7 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, time.perf_counter() - t0)
             opt.zero_grad(set_to_none=True)
-            loss = loss_fn(model(x), y, k, cfg.dice_weight)
+            loss = loss_fn(model(x), y, k, cfg.dice_weight, cfg.pos_weight)
             loss.backward()
             opt.step()
             step += 1
