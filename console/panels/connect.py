@@ -1,4 +1,5 @@
-"""Step 1: connect the scanner and the robot; shows versions, host control and latency."""
+"""Step 1: connect the scanner and the robot; shows what the procedure reports about each link (system,
+versions, endpoint, host control, latency, robot model and joints), whatever keys it uses."""
 
 from __future__ import annotations
 
@@ -11,16 +12,49 @@ from console.worker.requests import Connect
 
 from .base import PanelContext, card, esc, gate, on_request
 
+#: Friendlier labels (and units) for keys the procedures use; other keys are shown as they are.
+_LABELS: dict[str, tuple[str, str]] = {
+    "has_control": ("host control", ""), "host_control": ("host control", ""),
+    "rtt_ms_median": ("latency (RTT)", " ms"), "latency_ms": ("latency", " ms"),
+    "supply_kPa": ("supply", " kPa"), "url": ("endpoint", ""),
+    "realtime_template": ("real-time template", ""), "volume_template": ("volume template", ""),
+}
+_FIRST = ("name", "model", "system", "version", "url", "host", "port", "has_control", "host_control",
+          "rtt_ms_median", "latency_ms")
 
-def _fmt(d: dict[str, Any], key: str, unit: str = "") -> str:
-    v = d.get(key)
+
+def fmt_value(v: Any, unit: str = "") -> str:
+    """One value as escaped HTML text (dicts and lists compacted)."""
     if v is None:
         return "—"
-    if isinstance(v, float):
-        return f"{v:.1f}{unit}"
     if isinstance(v, bool):
         return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.1f}{unit}"
+    if isinstance(v, dict):
+        return esc(", ".join(f"{k}: {x}" for k, x in list(v.items())[:4]))
+    if isinstance(v, list | tuple):
+        return esc(", ".join(str(x) for x in v))
     return esc(v) + unit
+
+
+def link_rows(d: dict[str, Any]) -> list[tuple[str, str]]:
+    keys = [k for k in _FIRST if k in d] + [k for k in d if k not in _FIRST]
+    return [(_LABELS.get(k, (k.replace("_", " "), ""))[0], fmt_value(d[k], _LABELS.get(k, ("", ""))[1]))
+            for k in keys]
+
+
+def link_name(d: dict[str, Any]) -> str:
+    """A short name for the header line."""
+    for k in ("name", "model"):
+        if d.get(k):
+            return str(d[k])
+    sysinfo = d.get("system")
+    if isinstance(sysinfo, dict):
+        for k in ("manufacturerModel", "name", "model"):
+            if sysinfo.get(k):
+                return str(sysinfo[k])
+    return str(d.get("url") or d.get("host") or "?")
 
 
 class ConnectPanel:
@@ -39,11 +73,5 @@ class ConnectPanel:
         if c is None or c.seq == self._seq:
             return
         self._seq = c.seq
-        sc, rb = c.scanner, c.robot
-        self.info.content = (
-            card("Scanner", [("system", _fmt(sc, "name")), ("version", _fmt(sc, "version")),
-                             ("endpoint", _fmt(sc, "url")), ("host control", _fmt(sc, "host_control")),
-                             ("latency", _fmt(sc, "latency_ms", " ms"))], accent="#3fb950")
-            + card("Robot", [("controller", _fmt(rb, "name")), ("version", _fmt(rb, "version")),
-                             ("endpoint", _fmt(rb, "url")), ("supply", _fmt(rb, "supply_kPa", " kPa")),
-                             ("latency", _fmt(rb, "latency_ms", " ms"))], accent="#3fb950"))
+        self.info.content = (card("Scanner", link_rows(c.scanner), accent="#3fb950")
+                             + card("Robot", link_rows(c.robot), accent="#3fb950"))

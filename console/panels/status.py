@@ -79,9 +79,10 @@ class StatusPanel:
         extra = f"<div style='font-size:11px;color:#c9d1d9;margin-top:2px'>{esc(reason)}</div>" if reason else ""
         conn = ""
         if s is not None and s.connection is not None:
-            sc, rb = s.connection.scanner, s.connection.robot
+            from .connect import link_name
+
             conn = (f"<div style='font-size:11px;color:#8b949e;margin-top:2px'>scanner "
-                    f"{esc(sc.get('name', '?'))} · robot {esc(rb.get('name', '?'))}</div>")
+                    f"{esc(link_name(s.connection.scanner))} · robot {esc(link_name(s.connection.robot))}</div>")
         return (f"<div id='worker-state' data-state='{state.value}' style='background:{colour};color:white;"
                 f"padding:6px 10px;border-radius:6px;font-weight:700;letter-spacing:0.5px'>"
                 f"STATE: {esc(state.value.upper().replace('_', ' '))}{extra}</div>{conn}")

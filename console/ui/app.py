@@ -137,6 +137,7 @@ class ConsoleApp:
         self._scene_keys: dict[str, object] = {}
         self._preop_auto_hidden = False
         self._refresh_lock = threading.Lock()
+        self._last_fault_note: dict[str, float] = {}
         self.refreshes = 0
         """UI refresh iterations done (for tests and the benchmark)."""
 
@@ -409,8 +410,13 @@ class ConsoleApp:
         self.refreshes += 1
 
     def _notices(self) -> None:
+        now = time.monotonic()
         for n in self.model.take_notices():
             if isinstance(n, ev.Fault):
+                # fatal faults always; a non-fatal one at most every 10 s per source (all are in the Log tab)
+                if not n.fatal and now - self._last_fault_note.get(n.source, -1e9) < 10.0:
+                    continue
+                self._last_fault_note[n.source] = now
                 self.notify(None, f"Fault: {n.source}", n.reason, "red" if n.fatal else "orange")
             elif isinstance(n, ev.RequestRefused):
                 holder = self.control.holder

@@ -160,8 +160,8 @@ def display_oriented(image: np.ndarray, T_patient_pixel: np.ndarray, masks: list
     col, row = T[:3, 0].copy(), T[:3, 1].copy()
     origin = T[:3, 3].copy()
 
-    def score(c: np.ndarray, r: np.ndarray) -> float:
-        return float(c @ right / np.linalg.norm(c) + r @ down / np.linalg.norm(r))
+    def score(c: np.ndarray, r: np.ndarray) -> float:  # how well the axes line up, up to a flip
+        return float(abs(c @ right) / np.linalg.norm(c) + abs(r @ down) / np.linalg.norm(r))
 
     if score(row, col) > score(col, row):  # transposing puts a better axis along the columns
         img, ms = img.T, [m.T for m in ms]

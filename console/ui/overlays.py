@@ -95,7 +95,7 @@ class SliceMarks:
     kinematic: tuple[np.ndarray, np.ndarray] | None = None
     """The robot's forward-kinematics needle (hub side, tip), drawn dashed cyan."""
     measure: list[np.ndarray] = field(default_factory=list)
-    """One or two measuring points; two draw the distance in mm."""
+    """One or two measuring points; two draw the distance in mm (only on a slice that contains them)."""
     title: str = ""
     top_right: str = ""
     bottom_left: str = ""
@@ -221,7 +221,7 @@ def render_slice(image: np.ndarray, T_patient_pixel: np.ndarray, *, window: floa
         if annotate:
             _text(out, "target" if abs(dw) <= IN_PLANE_MM else f"target {dw:+.0f}mm", (xy[0] + 9, xy[1] + 14),
                   ORANGE, 0.4)
-    if m.measure:
+    if m.measure and all(abs(view.project(p)[1]) <= IN_PLANE_MM for p in m.measure[:2]):
         pts = [view.project(p)[0] for p in m.measure[:2]]
         for p in pts:
             cv2.drawMarker(out, p, CYAN, cv2.MARKER_DIAMOND, 9, 1, cv2.LINE_AA)

@@ -14,9 +14,12 @@ residuals (small random numbers) and the needle estimate (simulator truth plus 0
 
 from __future__ import annotations
 
+import multiprocessing
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -33,6 +36,26 @@ MAX_ANGLE_DEG = 40.0
 REACHED_MM = 2.0
 
 
+_CHILD: dict[str, Any] = {}
+
+
+def _child_init(seed: int) -> None:
+    """In the simulation process: the same phantom and simulator as the parent, and the segmenter."""
+    from tracker_core.segmentation import load_segmenter
+
+    _CHILD["sim"] = MRSimulator(Phantom.breast(seed=seed))
+    _CHILD["seg"] = load_segmenter("classical")
+
+
+def _child_slice(position: np.ndarray, normal: np.ndarray, read_hint: np.ndarray | None, entry: np.ndarray,
+                 tip: np.ndarray, shape: tuple[int, int], spacing: tuple[float, float], kind: str
+                 ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    pose = SlicePose.from_normal(position, normal, read_hint=read_hint)
+    res = _CHILD["sim"].slice(pose, Needle.from_entry(entry, tip), shape=shape, spacing=spacing)
+    dets = _CHILD["seg"].segment(res.image, kind)
+    return res.image, res.T_patient_pixel, [np.asarray(d.mask, dtype=bool) for d in dets[:1]]
+
+
 @dataclass(frozen=True, kw_only=True)
 class JointStateFK(ev.JointState):
     """Joint state with the forward-kinematics needle (the fields ``console.ui.model.kinematic_needle`` reads)."""
@@ -43,11 +66,16 @@ class JointStateFK(ev.JointState):
 
 
 class ProcedureDouble:
-    """See the module docstring. ``slice_shape``/``slice_spacing`` size the tracking slices."""
+    """See the module docstring. ``slice_shape``/``slice_spacing`` size the tracking slices.
+
+    ``out_of_process=True`` simulates the tracking slices in a child process, as a real scanner is another
+    machine: numpy calls such as ``bincount`` hold the GIL for hundreds of ms, and in-process they would
+    stall the console's websocket loop (measured: acknowledgements delayed until the slice was done).
+    """
 
     def __init__(self, *, seed: int = 0, slice_shape: tuple[int, int] = (96, 96),
                  slice_spacing: tuple[float, float] = (1.5, 1.5), advance_mm: float = 6.0,
-                 frame_pause_s: float = 0.0, volume_spacing_mm: float = 2.0) -> None:
+                 frame_pause_s: float = 0.0, volume_spacing_mm: float = 2.0, out_of_process: bool = False) -> None:
         self.rng = np.random.default_rng(seed)
         self.phantom = Phantom.breast(seed=seed)
         self.sim = MRSimulator(self.phantom)
@@ -67,6 +95,10 @@ class ProcedureDouble:
         self.drift = np.zeros(3)
         self._group = 0
         self._last_update = 0.0
+        self._pool: ProcessPoolExecutor | None = None
+        if out_of_process:
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_child_init, initargs=(seed,))
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -215,20 +247,27 @@ class ProcedureDouble:
         tip = self._true_tip()
         needle = Needle.from_entry(self.entry - 5.0 * d, tip)
         g = self._group
+        read_hint = None
         if g == 0:
-            pose = SlicePose.from_normal(self.entry + 3.0 * d, d)
+            position, normal = self.entry + 3.0 * d, d
         elif g == 1:
-            pose = SlicePose.from_normal(tip - 2.0 * d, d)
+            position, normal = tip - 2.0 * d, d
         else:
             n = np.cross(d, [0.0, 0.0, 1.0])
-            pose = SlicePose.from_normal(0.5 * (self.entry + tip), n / np.linalg.norm(n), read_hint=d)
+            position, normal, read_hint = 0.5 * (self.entry + tip), n / np.linalg.norm(n), d
+        kind = "refined" if g == 2 else "axial"
         acquired = time.time()
-        res = self.sim.slice(pose, needle, shape=self.slice_shape, spacing=self.slice_spacing)
+        if self._pool is not None:
+            image, T, masks = self._pool.submit(_child_slice, position, normal, read_hint, self.entry - 5.0 * d, tip,
+                                                self.slice_shape, self.slice_spacing, kind).result()
+        else:
+            pose = SlicePose.from_normal(position, normal, read_hint=read_hint)
+            res = self.sim.slice(pose, needle, shape=self.slice_shape, spacing=self.slice_spacing)
+            image, T, masks = res.image, res.T_patient_pixel, self._segment(res.image, kind)
         if self.frame_pause_s:
             time.sleep(self.frame_pause_s)
-        masks = self._segment(res.image, "refined" if g == 2 else "axial")
         ctx.publish(ev.FrameReceived(group=g, acquired_at_s=acquired, received_at_s=time.time() + 0.004,
-                                     T_patient_pixel=res.T_patient_pixel.tolist(), image=res.image, masks=masks,
+                                     T_patient_pixel=np.asarray(T).tolist(), image=image, masks=masks,
                                      score=0.9 if masks else None))
         self._group = (g + 1) % 3
         if g != 2:
@@ -261,4 +300,6 @@ class ProcedureDouble:
             self._halted = True
 
     def close(self) -> None:
-        return None
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None

@@ -29,7 +29,8 @@ pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
 
 @pytest.fixture()
 def console() -> Iterator[tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]]:
-    double = ProcedureDouble(seed=0, slice_shape=(80, 80), slice_spacing=(1.6, 1.6), advance_mm=5.0)
+    double = ProcedureDouble(seed=0, slice_shape=(80, 80), slice_spacing=(1.6, 1.6), advance_mm=4.0,
+                             out_of_process=True)
     worker = ProcedureWorker(double).start()
     app = ConsoleApp(worker).start()
     try:
@@ -88,6 +89,29 @@ def test_guided_flow_to_target(browser: Any, console: tuple[ConsoleApp, Procedur
     assert double.phantom.lesion is not None
     assert bool(double.phantom.lesion.contains(picked[None, :])[0]), "the picked point is not in the lesion"
     page.get_by_text("pending target").wait_for()
+
+    # the measuring tool: M, then two clicks on the axial plane 20 mm apart → the distance in mm (both on the
+    # camera's side of the coronal and sagittal planes, which now pass through the target)
+    page.keyboard.press("m")
+    deadline = time.monotonic() + 10
+    while app.selection.mode != "measure" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert app.selection.mode == "measure"
+    for offset in ((5.0, -5.0, 0.0), (17.0, -21.0, 0.0)):
+        x, y = screen_point(app, page, on_plane + np.array(offset))
+        page.mouse.click(x, y)
+        page.wait_for_timeout(300)
+    deadline = time.monotonic() + 10
+    while app.selection.measured_mm() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    d = app.selection.measured_mm()
+    assert d is not None and abs(d - 20.0) < 1.0, d
+    page.get_by_role("tab", name="View", exact=True).first.click()
+    page.get_by_text(f"{d:.1f} mm").first.wait_for()
+    _shot(page, artifacts, "04b-measure")
+    page.keyboard.press("t")
+    page.get_by_role("tab", name="Pre-op", exact=True).first.click()
+    assert np.allclose(app.selection.target, picked)  # type: ignore[arg-type]  # measuring left the target alone
     _shot(page, artifacts, "04-target-picked")
 
     click_button(page, "Confirm target")

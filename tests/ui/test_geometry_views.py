@@ -134,3 +134,13 @@ def test_live_slices_are_flipped_for_display_without_moving_pixels(seed: int) ->
     nz = abs(T[2, 2]) > 0.7
     down = np.array([0.0, 1.0, 0.0]) if nz else np.array([0.0, 0.0, -1.0])
     assert float(T2[:3, 1] @ down) >= 0
+
+
+def test_near_sagittal_live_slice_reads_like_a_sagittal_view() -> None:
+    from console.ui.mpr import display_oriented
+    from tracker_core.geometry import SlicePose
+
+    pose = SlicePose.from_normal((0.0, 0.0, 0.0), (0.97, 0.1, 0.2))
+    T = pose.T_patient_pixel((6, 8), (1.0, 1.0))
+    _, T2, _ = display_oriented(np.zeros((6, 8)), T, [])
+    assert orientation_letters(T2) == {"left": "A", "right": "P", "top": "H", "bottom": "F"}
