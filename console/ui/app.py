@@ -189,6 +189,7 @@ class ConsoleApp:
         ctx = PanelContext(server=server, submit=self.submit, may_control=self.may_control, notify=self.notify,
                            emergency=self.emergency)
         self.scene = ConsoleScene(server, self._on_pick)
+        self.target_gizmo = self.scene.add_target_gizmo(self._gizmo_moved)
         gui = server.gui
         self.status = StatusPanel(ctx)
         self.status.badge.order = 1.0
@@ -353,6 +354,17 @@ class ConsoleApp:
         self.selection.pick(p, modifier)
         if mode != "measure" and self.display_panel.follow.value:
             self._planes_through(p, except_key=key)
+        self.model.changed.set()
+
+    def _gizmo_moved(self, p: np.ndarray, client: viser.ClientHandle | None) -> None:
+        if not self.may_control(client):
+            self.notify(client, "View only", "Take control to move the target.", "yellow")
+            self._scene_keys.pop("target", None)  # put the gizmo back on the target
+            self.model.changed.set()
+            return
+        self.selection.set_target(p)
+        if self.display_panel.follow.value:
+            self._planes_through(p)
         self.model.changed.set()
 
     def _planes_through(self, p: np.ndarray, except_key: str = "") -> None:
@@ -544,6 +556,12 @@ class ConsoleApp:
             return True
 
         t = self.selection.target
+        adjustable = (t is not None and self.selection.mode == "target"
+                      and refusal_reason("SetTarget", s.state) is None)
+        if changed("gizmo", (self.selection.version, adjustable)):
+            if t is not None:
+                self.target_gizmo.position = (float(t[0]), float(t[1]), float(t[2]))
+            self.target_gizmo.visible = adjustable
         if changed("target", (self.selection.version,)):
             sc.marker("/plan/target", t, _TARGET_RGB, 2.5, "target")
             sc.marker("/plan/entry", self.selection.entry, _ENTRY_RGB, 2.0, "entry")

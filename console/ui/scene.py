@@ -55,6 +55,22 @@ class ConsoleScene:
         cam.near = 1.0
         cam.far = 5000.0
 
+    # ------------------------------------------------------------------ target gizmo
+    def add_target_gizmo(self, on_moved: Callable[[np.ndarray, viser.ClientHandle | None], None]
+                         ) -> viser.TransformControlsHandle:
+        """A translate-only gizmo at the pending target; dragging it calls ``on_moved(p_patient, client)``
+        when the drag ends. Hidden until there is a target to adjust."""
+        g = self.scene.add_transform_controls("/plan/target_gizmo", scale=25.0, disable_rotations=True,
+                                              depth_test=False, visible=False,
+                                              translation_limits=((-2000.0, 2000.0),) * 3)
+
+        @g.on_update
+        def _(event: viser.TransformControlsEvent) -> None:
+            if event.client is not None and event.phase == "end":
+                on_moved(np.asarray(g.position, dtype=np.float64), event.client)
+
+        return g
+
     # ------------------------------------------------------------------ framing
     def frame_volume(self, centre: np.ndarray, extent_mm: float) -> None:
         """Aim the default camera at ``centre`` from anterior, the patient's left and above."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,7 @@ def test_viewer_is_refused_politely_then_takes_control(browser: Any, console: tu
     operator.locator("#control-status[data-control='yes']").wait_for()
     viewer = open_console(browser, app.url, 1280, 900)
     viewer.locator("#control-status[data-control='no']").wait_for()
+    assert viewer.get_by_role("button", name=re.compile("share", re.IGNORECASE)).count() == 0  # no share tunnel
 
     click_button(viewer, "Connect")
     viewer.get_by_text("View only").first.wait_for(timeout=10_000)

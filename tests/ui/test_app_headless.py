@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from console.panels.base import set_value
 from console.ui import ConsoleApp
 from console.worker import ProcedureWorker, State
 from console.worker import requests as rq
@@ -66,6 +67,19 @@ def test_next_steps_pick_and_unreachable_plan(app: tuple[ConsoleApp, ProcedureWo
                            None)
     assert hit is not None and np.allclose(hit, [lesion[0], lesion[1], z])
     assert np.allclose(a.selection.target, hit)  # type: ignore[arg-type]
+    a.refresh()
+    assert a.target_gizmo.visible and np.allclose(a.target_gizmo.position, hit)  # adjustable by dragging
+    a._gizmo_moved(hit + np.array([1.0, 0.0, 0.0]), None)
+    assert np.allclose(a.selection.target, hit + np.array([1.0, 0.0, 0.0]))  # type: ignore[arg-type]
+    a.selection.set_target(hit)
+    # window/level: a narrower window re-renders the axial view with more contrast
+    a.refresh()
+    view = a.slices.views["axial"]
+    before = np.asarray(view.image.image).copy()
+    set_value(view.window, float(view.window.value) / 4.0)
+    a.refresh()
+    after = np.asarray(view.image.image)
+    assert after.shape == before.shape and float(after.std()) > float(before.std())
     # the other two planes moved through the pick
     assert a.display_panel.index["coronal"].value != 0
     # an entry far off the robot's axis: the plan is refused with the reason, shown in the plan panel
@@ -80,6 +94,7 @@ def test_next_steps_pick_and_unreachable_plan(app: tuple[ConsoleApp, ProcedureWo
 
 def test_viewer_requests_are_not_sent(app: tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]) -> None:
     a, worker, _ = app
+    assert a.server is not None and a.server.get_host() == "127.0.0.1"  # loopback only by default
     a.control.take(7)
     viewer = _FakeClient(8)
     assert not a.submit(rq.Connect(), viewer)  # type: ignore[arg-type]
