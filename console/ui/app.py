@@ -413,6 +413,8 @@ class ConsoleApp:
             # (which would hide them); the operator can show them again under View → Layers
             self._preop_auto_hidden = True
             set_value(self.display_panel.layers["preop"], False)
+            if s.target is not None:  # and bring the needle's neighbourhood into view
+                self.scene.frame_volume(np.asarray(s.target.target_patient, dtype=np.float64), 220.0)
         if s.volume is not None and s.volume_version != self._volume_version:
             self._volume_version = s.volume_version
             self._new_volume(s)

@@ -136,32 +136,45 @@ def body_surface(volume: Volume, *, step: int = 3, level: float | None = None) -
 
 
 def lesion_surface(volume: Volume, seed_patient: np.ndarray, *, radius_mm: float = 25.0,
-                   tolerance: float = 0.25) -> Mesh:
-    """The region connected to the seed whose (smoothed) intensity is within ``tolerance`` × the local
-    intensity range of the seed's, inside a ball of ``radius_mm``; its surface. Empty if the seed is
-    outside the volume or the region reaches the ball's edge everywhere (no distinct lesion)."""
+                   tolerances: tuple[float, ...] = (0.25, 0.18, 0.12, 0.08)) -> Mesh:
+    """The lesion around the picked target, for display: the region connected to the seed whose smoothed
+    intensity is within ``tolerance`` × the local intensity range of the seed's, inside a ball of
+    ``radius_mm``; the widest tolerance whose region stays clear of the ball's edge (a distinct lesion, not
+    the tissue it sits in). Empty if the seed is outside the volume or no tolerance gives a closed region."""
+    empty = Mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32))
     inv = np.linalg.inv(volume.T_patient_voxel)
     seed = transform_points(inv, np.asarray(seed_patient, dtype=np.float64))
     sp = volume.spacing
+    si = np.round(seed).astype(int)
+    if np.any(si < 0) or np.any(si >= np.array(volume.shape_ijk)):
+        return empty
     r = np.ceil(radius_mm / sp).astype(int)
-    lo = np.maximum(np.round(seed).astype(int) - r, 0)
-    hi = np.minimum(np.round(seed).astype(int) + r + 1, np.array(volume.shape_ijk))
-    if np.any(hi - lo < 3) or np.any(np.round(seed) < 0) or np.any(np.round(seed) >= np.array(volume.shape_ijk)):
-        return Mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32))
+    lo = np.maximum(si - r, 0)
+    hi = np.minimum(si + r + 1, np.array(volume.shape_ijk))
+    if np.any(hi - lo < 3):
+        return empty
     roi = np.asarray(volume.array[lo[2]:hi[2], lo[1]:hi[1], lo[0]:hi[0]], dtype=np.float32)
     roi = ndimage.gaussian_filter(roi, 1.0)
-    s = np.round(seed).astype(int) - lo
+    s = si - lo
     v0 = float(roi[s[2], s[1], s[0]])
     rng = float(np.percentile(roi, 98) - np.percentile(roi, 2)) or 1.0
-    band = np.abs(roi - v0) <= tolerance * rng
     kk, jj, ii = np.meshgrid(*(np.arange(n) for n in roi.shape), indexing="ij")
     d2 = ((ii - s[0]) * sp[0]) ** 2 + ((jj - s[1]) * sp[1]) ** 2 + ((kk - s[2]) * sp[2]) ** 2
-    band &= d2 <= radius_mm ** 2
-    lab, _ = ndimage.label(band)
-    region = lab == lab[s[2], s[1], s[0]]
-    if not region[s[2], s[1], s[0]]:
-        return Mesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int32))
-    region = ndimage.binary_opening(region, iterations=1) | (lab == -1)
+    ball = d2 <= radius_mm ** 2
+    rim = ball & (d2 > (radius_mm - 2.0 * float(sp.max())) ** 2)
+    region = None
+    for tol in tolerances:
+        # opening cuts the one-voxel bridges that partial-volume voxels on tissue interfaces form
+        band = ndimage.binary_opening((np.abs(roi - v0) <= tol * rng) & ball)
+        lab, _ = ndimage.label(band)
+        if lab[s[2], s[1], s[0]] == 0:
+            continue
+        cand = lab == lab[s[2], s[1], s[0]]
+        if cand.sum() >= 8 and not np.any(cand & rim):
+            region = cand
+            break
+    if region is None:
+        return empty
     field = ndimage.gaussian_filter(np.pad(region.astype(np.float32), 1), 0.8)
     v, f = surface_nets(field, 0.5)
     return Mesh(_to_patient(volume, v - 1.0, 1, lo.astype(float)), f)
