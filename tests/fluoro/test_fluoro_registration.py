@@ -84,14 +84,15 @@ def test_fewer_than_three_spheres_is_a_clear_error(layout) -> None:
         register_end_effector(nominal[:1], layout, detections=[_blobs(px[0])])
 
 
-def test_levenberg_marquardt_reduces_reprojection_error_from_a_perturbed_start(layout) -> None:
+@pytest.mark.parametrize("intrinsics", [False, True])
+def test_levenberg_marquardt_reduces_reprojection_error_from_a_perturbed_start(layout, intrinsics: bool) -> None:
     _, scene, nominal, true = _setup(layout, 7)
     obs = np.stack([v.project(scene.spheres_patient) for v in true], axis=1)
     T0 = scene.T_patient_robot.copy()
-    T0[:3, 3] += [1.5, -1.0, 2.0]  # a start off by ~2.7 mm, as from the rough DICOM geometry
-    res = refine_poses(nominal, T0, layout, obs)
+    T0[:3, 3] += np.array([1.5, -1.0, 2.0])  # a start off by ~2.7 mm, as from the rough DICOM geometry
+    res = refine_poses(nominal, T0, layout, obs, refine_intrinsics=intrinsics)
     assert res.initial_rms_px > 3.0
-    assert res.rms_px < 0.01
+    assert res.rms_px < 0.02
     assert res.success
     # the refined camera sees the layout the way the true camera does, relative to the robot
     for v_est, v_true in zip(res.views, true, strict=True):

@@ -51,13 +51,13 @@ class LayoutMatch:
     n_matched: int
     n_hypotheses: int
 
-    def blob_indices(self) -> FloatArray:
+    def blob_indices(self) -> np.ndarray:
         """(n_spheres, 2) blob index in image A and image B per sphere; −1 where unmatched."""
         out = -np.ones((len(self.sphere_to_candidate), 2), dtype=np.int64)
         for k, c in enumerate(self.sphere_to_candidate):
             if c >= 0:
                 out[k] = (self.candidates[c].i_a, self.candidates[c].i_b)
-        return out  # type: ignore[return-value]
+        return out
 
 
 def closest_points(p: FloatArray, u: FloatArray, q: FloatArray, v: FloatArray) -> tuple[FloatArray, float]:

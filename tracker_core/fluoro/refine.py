@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -86,11 +86,16 @@ def refine_poses(
     sigma_rot_deg: float = 2.0,
     sigma_trans_mm: float = 10.0,
     refine_views: bool = True,
+    refine_intrinsics: bool = False,
+    sigma_principal_px: float = 5.0,
+    sigma_focal_rel: float = 0.005,
 ) -> RefineResult:
     """Minimise reprojection error over the image poses and the layout pose.
 
     ``observed_px`` is ``(n_spheres, n_views, 2)`` with NaN where a sphere was not detected in a view.
     With ``refine_views=False`` only the layout pose moves (a check of how much the images needed).
+    ``refine_intrinsics`` also frees each image's principal point (prior ``sigma_principal_px``) and focal
+    length (relative prior ``sigma_focal_rel``): 3 more unknowns per image, for detector shift / SID error.
     """
     L = np.asarray(layout_mm, float)
     obs = np.asarray(observed_px, float)
@@ -99,7 +104,8 @@ def refine_poses(
         raise ValueError(f"observed_px must be (n_spheres={len(L)}, n_views={nv}, 2), got {obs.shape}")
     seen = np.all(np.isfinite(obs), axis=2)
     n_obs = int(seen.sum())
-    n_params = (6 * nv if refine_views else 0) + 6
+    n_view = (6 if refine_views else 0) + (3 if refine_intrinsics else 0)
+    n_params = n_view * nv + 6
     if n_obs < 3 or np.any(seen.sum(axis=0) < 2):
         raise RegistrationError(
             f"too few sphere detections to refine: {seen.sum(axis=0).tolist()} per view (need ≥ 2 per view, ≥ 3 total)"
@@ -111,12 +117,21 @@ def refine_poses(
     sr, st = math.radians(sigma_rot_deg), sigma_trans_mm
 
     def unpack(x: FloatArray) -> tuple[list[CArmProjection], FloatArray]:
-        vs = list(views)
-        if refine_views:
-            vs = []
-            for j, v in enumerate(views):
-                D = _exp_about(x[6 * j : 6 * j + 3], x[6 * j + 3 : 6 * j + 6], isos[j])
-                vs.append(v.with_pose(invert_transform(D @ T_pc0[j])))
+        vs = []
+        for j, v in enumerate(views):
+            xv = x[n_view * j : n_view * (j + 1)]
+            if refine_views:
+                D = _exp_about(xv[0:3], xv[3:6], isos[j])
+                v = v.with_pose(invert_transform(D @ T_pc0[j]))
+            if refine_intrinsics:
+                k = xv[-3:]
+                K = v.K.copy()
+                K[0, 2] += k[0]
+                K[1, 2] += k[1]
+                K[0, 0] *= math.exp(k[2])
+                K[1, 1] *= math.exp(k[2])
+                v = replace(v, K=K)
+            vs.append(v)
         xr = x[-6:]
         T = _exp_about(xr[:3], xr[3:], c_layout) @ T0
         return vs, T
@@ -129,10 +144,14 @@ def refine_poses(
             pr = v.project(pts[seen[:, j]])
             r = (pr - obs[seen[:, j], j]) / sigma_px
             parts.append(np.nan_to_num(r, nan=1e4).ravel())
-        if refine_views:
-            for j in range(nv):
-                parts.append(x[6 * j : 6 * j + 3] / sr)
-                parts.append(x[6 * j + 3 : 6 * j + 6] / st)
+        for j in range(nv):
+            xv = x[n_view * j : n_view * (j + 1)]
+            if refine_views:
+                parts.append(xv[0:3] / sr)
+                parts.append(xv[3:6] / st)
+            if refine_intrinsics:
+                parts.append(xv[-3:-1] / sigma_principal_px)
+                parts.append(xv[-1:] / sigma_focal_rel)
         return np.concatenate(parts)
 
     x0 = np.zeros(n_params)
@@ -146,8 +165,8 @@ def refine_poses(
         if refine_views:
             corr.append(
                 (
-                    math.degrees(float(np.linalg.norm(sol.x[6 * j : 6 * j + 3]))),
-                    float(np.linalg.norm(sol.x[6 * j + 3 : 6 * j + 6])),
+                    math.degrees(float(np.linalg.norm(sol.x[n_view * j : n_view * j + 3]))),
+                    float(np.linalg.norm(sol.x[n_view * j + 3 : n_view * j + 6])),
                 )
             )
         else:

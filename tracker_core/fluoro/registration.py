@@ -106,6 +106,7 @@ def register_end_effector(
     distance_tol_mm: float = 3.0,
     inlier_tol_mm: float = 4.0,
     reassociate_tol: float = 0.5,
+    refine_intrinsics: bool = False,
     rng: np.random.Generator | None = None,
 ) -> RegistrationResult:
     """Register the sphere layout (robot/end-effector frame, mm) from two views.
@@ -137,7 +138,7 @@ def register_end_effector(
     match = match_layout(cands, L, distance_tol_mm=distance_tol_mm, inlier_tol_mm=inlier_tol_mm, rng=rng)
     assign = np.asarray(match.blob_indices(), dtype=np.int64)
     obs = _observations(assign, dets)
-    ref = refine_poses(views, match.T_patient_layout, L, obs)
+    ref = refine_poses(views, match.T_patient_layout, L, obs, refine_intrinsics=refine_intrinsics)
     # adopt detections of spheres unmatched in one (or both) image(s), now that the geometry is refined
     radius = [expected_radius_px(v, sphere_diameter_mm) for v in views]
     pts = L @ ref.T_patient_layout[:3, :3].T + ref.T_patient_layout[:3, 3]
@@ -159,7 +160,7 @@ def register_end_effector(
                 changed = True
     if changed:
         obs = _observations(assign, dets)
-        ref = refine_poses(views, match.T_patient_layout, L, obs)
+        ref = refine_poses(views, match.T_patient_layout, L, obs, refine_intrinsics=refine_intrinsics)
     T = ref.T_patient_layout
     pts = L @ T[:3, :3].T + T[:3, 3]
     res_mm = np.full((len(L), 2), np.nan)
