@@ -124,8 +124,14 @@ class PlanReady(Event):
 @dataclass(frozen=True, kw_only=True)
 class JointState(Event):
     q_steps: list[int]
+    """What the controller believes (step counting)."""
     moving: bool
     supply_kPa: float
+    needle_entry_patient: list[float] | None = None
+    """Needle-guide tip from forward kinematics of ``q_steps`` (patient LPS mm), once registered."""
+    needle_tip_patient: list[float] | None = None
+    """Needle tip from forward kinematics (patient LPS mm), once registered."""
+    insertion_mm: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -355,6 +355,15 @@ class BiopsyProcedure:
         ctx.set_state(State.TARGET_SET, "re-planning")
         self._on_Plan(req, ctx)
 
+    def _on_Reset(self, req: rq.Reset, ctx: WorkerContext) -> None:
+        self.close()
+        fresh = BiopsyProcedure(self.config, segmenter=self._segmenter)
+        keep = {"_robot_lock"}
+        for k, v in vars(fresh).items():
+            if k not in keep:
+                setattr(self, k, v)
+        ctx.set_state(State.IDLE, "reset: links closed")
+
     def _on_Abort(self, req: rq.Abort, ctx: WorkerContext) -> None:
         self._end_safely(ctx, "worker", req.reason, fatal=False)
 
@@ -503,7 +512,13 @@ class BiopsyProcedure:
         links = self._need_links()
         js = links.robot.wait_until_idle(timeout_s=self.config.motion_timeout_s)
         self._motion_end = time.time()
-        ctx.publish(ev.JointState(q_steps=list(js.q), moving=js.moving, supply_kPa=js.supply_kPa))
+        guide = tip = None
+        q = self.robot_model.from_steps(js.q)
+        if self.T_patient_robot is not None:
+            guide = transform_points(self.T_patient_robot, self.robot_model.guide_pose(q)[:3, 3]).tolist()
+            tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q)).tolist()
+        ctx.publish(ev.JointState(q_steps=list(js.q), moving=js.moving, supply_kPa=js.supply_kPa,
+                                  needle_entry_patient=guide, needle_tip_patient=tip, insertion_mm=float(q[-1])))
         return js
 
     def _gap_to_skin_mm(self) -> float:

@@ -106,6 +106,12 @@ class Replan(Request):
 
 
 @dataclass(frozen=True)
+class Reset(Request):
+    """After EMERGENCY, an abort or the end: close the links and start over from IDLE (the robot controller
+    stays in EMERGENCY / STOP until the next Connect sends START_UP)."""
+
+
+@dataclass(frozen=True)
 class Abort(Request):
     """Stop safely with a reason."""
 

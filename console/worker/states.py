@@ -65,6 +65,7 @@ ADMITTED: dict[str, frozenset[State]] = {
     "InsertStep": frozenset({State.PAUSED, State.INSERTED}),
     "Retract": frozenset({State.PAUSED, State.INSERTED, State.TRACKING, State.TARGET_REACHED}),
     "Replan": frozenset({State.PAUSED, State.INSERTED, State.ABORTED}),
+    "Reset": frozenset({State.EMERGENCY, State.ABORTED, State.TARGET_REACHED, State.IDLE}),
 }
 
 #: What the operator must do before a request is possible, by request kind (for refusals and the UI).
@@ -82,6 +83,7 @@ PREREQUISITE: dict[str, str] = {
     "InsertStep": "pause tracking (or finish the initial insertion) first",
     "Retract": "the needle is not inserted",
     "Replan": "pause tracking first",
+    "Reset": "the procedure is still running: stop it first",
 }
 
 
@@ -89,8 +91,8 @@ def refusal_reason(kind: str, state: State) -> str | None:
     """None if ``kind`` is admitted in ``state``; otherwise why not, in words for the operator."""
     if kind in ("Emergency", "Shutdown", "Abort"):
         return None
-    if state is State.EMERGENCY:
-        return "EMERGENCY is active: restart the procedure (Connect after reset) to continue"
+    if state is State.EMERGENCY and kind != "Reset":
+        return "EMERGENCY is active: Reset (the links close, the robot stays stopped), then Connect again"
     admitted = ADMITTED.get(kind)
     if admitted is None:
         return f"unknown request {kind!r}"

@@ -53,8 +53,10 @@ def test_emergency_at_every_step_of_the_guided_flow(suite, classical_segmenter):
         w.submit(rq.InsertStep(depth_mm=5.0))
         refused = [e for e in seen if isinstance(e, ev.RequestRefused) and e.request == "InsertStep"]
         assert refused and "EMERGENCY" in refused[-1].reason
+        # Reset closes the links; Connect again brings the controller back with START_UP.
+        w.submit(rq.Reset())
+        assert w.state is State.IDLE
         w.stop()
-        # The controller holds EMERGENCY until START_UP; the next round's Connect sends START_UP.
 
 
 def test_emergency_from_another_thread_while_tracking(suite, classical_segmenter):

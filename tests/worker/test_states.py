@@ -29,7 +29,10 @@ def test_each_guided_step_admits_the_request_that_leads_to_the_next():
         assert refusal_reason(leads_to[state], state) is None
 
 
-def test_nothing_but_emergency_abort_leaves_emergency():
+def test_only_reset_leaves_emergency():
     for kind in ADMITTED:
         why = refusal_reason(kind, State.EMERGENCY)
-        assert why is not None and "EMERGENCY" in why
+        if kind == "Reset":
+            assert why is None
+        else:
+            assert why is not None and "EMERGENCY" in why
