@@ -1,6 +1,6 @@
 """``needle-console serve``: the operator console in the browser.
 
-With no flags it starts the simulated suite (scanner and robot on free loopback ports) and connects the
+With no flags it starts the simulated suite in a child process (`sim world` on free loopback ports) and connects the
 real clients to it; with ``--scanner https://HOST:7787 --robot igtl://HOST:18944`` it drives real peers.
 The procedure is the same ``BiopsyProcedure`` that ``run --headless`` uses; this module only adds the
 browser. viser is imported lazily (``console.ui``) so that the CLI
@@ -75,16 +75,17 @@ def build_procedure(args: argparse.Namespace) -> tuple[Any, Callable[[], None]]:
     BiopsyProcedure = procedure_module.BiopsyProcedure
     ProcedureConfig = procedure_module.ProcedureConfig
     if args.scanner == "sim":
-        from console.scenario import load_scenario
-        from console.sim_suite import suite_for_scenario
+        from console.sim_process import SimSuiteProcess
         from tracker_core.scanner import simulator_licence_path
 
-        suite = suite_for_scenario(load_scenario(args.scenario)).start()
+        # The simulated suite runs in its own process, reached only over the wire, like hardware.
+        suite = SimSuiteProcess(args.scenario).start()
         try:
             config = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
                                      scanner_ca_pem=suite.scanner_cert_pem,
                                      licence_file=args.licence or simulator_licence_path(),
-                                     robot_port=suite.robot.port, segmenter=args.segmenter)
+                                     robot_host=suite.robot_host, robot_port=suite.robot_port,
+                                     segmenter=args.segmenter)
             return BiopsyProcedure(config), suite.stop
         except Exception:
             suite.stop()
@@ -107,7 +108,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         procedure, release = build_procedure(args)
     except ModuleNotFoundError as exc:
-        if exc.name and exc.name.startswith(("console.worker.procedure", "console.sim_suite", "console.scenario")):
+        if exc.name and exc.name.startswith(("console.worker.procedure", "console.sim_process", "console.scenario")):
             print(f"needle-console serve: {exc.name} is not built yet", file=sys.stderr)
             return 3
         raise
