@@ -10,6 +10,11 @@ needle-guide pose). ``T_robot_endeffector(q) = Trans(X, Y, 0)·Rx(A)·Ry(B)``; t
 fixed in that frame, so at home (q = 0) the registration gives ``T_patient_robot`` directly.
 IK: ``n = (t − e)/‖t − e‖``, ``B = asin(n_x)``, ``A = atan2(−n_y, n_z)``; the pivot (X, Y, 0) is where the
 line through e along n crosses z = 0.
+
+Set-points on the wire are whole steps (contract /work/shared/robot-igtl.md): the TOML's ``[[joints]]``
+(chain format of :mod:`robot_link.model_config`) gives the step sizes and the joint order
+``[X, Y, A, B, insertion]``; the same file lets :class:`robot_link.sim_controller.SimController` serve an
+iSYS1-like robot. The iSYS1 does not insert (the needle goes in by hand), so the insertion set-point is 0.
 """
 
 from __future__ import annotations
@@ -29,8 +34,10 @@ from tracker_core.geometry import FloatArray, check_transform, invert_transform,
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "static" / "robots" / "isys1_like.toml"
 
-#: unit string of an iSYS1 JOINTS_/REREF_ body: q = [X mm, Y mm, A deg, B deg]
-SETPOINT_UNIT = "mm_deg"
+#: unit string of an iSYS1 JOINTS_/REREF_ body: q = whole steps of [X, Y, A, B, insertion]
+SETPOINT_UNIT = "steps"
+#: joint names in the TOML's [[joints]] (the wire order)
+JOINT_NAMES = ("X", "Y", "A", "B", "insertion")
 
 
 class ISys1ConfigError(ValueError):
@@ -56,6 +63,20 @@ class ISys1Limits:
 
 
 @dataclass(frozen=True)
+class ISys1Steps:
+    """Size of one step per joint: X, Y, insertion in mm, A, B in degrees."""
+
+    x_mm: float = 0.05
+    y_mm: float = 0.05
+    a_deg: float = 0.05
+    b_deg: float = 0.05
+    insertion_mm: float = 0.05
+
+    def as_array(self) -> FloatArray:
+        return np.array([self.x_mm, self.y_mm, self.a_deg, self.b_deg, self.insertion_mm])
+
+
+@dataclass(frozen=True)
 class ISys1Config:
     """Everything configurable about the robot (from TOML)."""
 
@@ -69,6 +90,8 @@ class ISys1Config:
     spheres_mm: FloatArray
     """(N, 3) registration sphere centres in the end-effector frame (= robot frame at home)."""
     source: str = ""
+    steps: ISys1Steps = ISys1Steps()
+    """Step sizes from the ``[[joints]]`` chain (what JOINTS_ bodies count in)."""
 
     @classmethod
     def from_toml(cls, path: str | Path | None = None) -> ISys1Config:
@@ -108,6 +131,7 @@ class ISys1Config:
                 f"{source}: [end_effector] spheres_mm must be ≥ 3 points [x, y, z], got {spheres.shape}"
             )
         name = str(data.get("robot", {}).get("name", "iSYS1-like"))
+        steps = _steps_from_joints(data, source, limits)
         return cls(
             name=name,
             limits=limits,
@@ -116,7 +140,31 @@ class ISys1Config:
             sphere_diameter_mm=num("end_effector", "sphere_diameter_mm"),
             spheres_mm=spheres,
             source=source,
+            steps=steps,
         )
+
+
+def _steps_from_joints(data: Mapping[str, Any], source: str, limits: ISys1Limits) -> ISys1Steps:
+    """Step sizes from the chain-format ``[[joints]]``, checked against ``[limits]`` (one robot, one file)."""
+    joints = data.get("joints")
+    if not isinstance(joints, list) or [j.get("name") if isinstance(j, dict) else None for j in joints] != list(
+        JOINT_NAMES
+    ):
+        got = [j.get("name") if isinstance(j, dict) else j for j in joints] if isinstance(joints, list) else joints
+        raise ISys1ConfigError(f"{source}: [[joints]] must list {list(JOINT_NAMES)} in that order, got {got!r}")
+    out: list[float] = []
+    want = {"X": limits.x_mm, "Y": limits.y_mm, "A": limits.a_deg, "B": limits.b_deg}
+    for j in joints:
+        step = j.get("step")
+        if isinstance(step, bool) or not isinstance(step, (int, float)) or not math.isfinite(step) or step <= 0:
+            raise ISys1ConfigError(f"{source}: [[joints]] {j['name']} step = {step!r} must be a number > 0")
+        if j["name"] in want and (j.get("min") != -want[j["name"]] or j.get("max") != want[j["name"]]):
+            raise ISys1ConfigError(
+                f"{source}: [[joints]] {j['name']} range [{j.get('min')}, {j.get('max')}] disagrees with "
+                f"[limits] ±{want[j['name']]:g}"
+            )
+        out.append(float(step))
+    return ISys1Steps(*out)
 
 
 @dataclass(frozen=True)
@@ -314,25 +362,50 @@ class ISys1Model:
         return transform_vectors(T_patient_robot, self.direction(q))
 
 
+def joints_to_steps(q: JointTarget, model: ISys1Model | None = None) -> list[int]:
+    """Whole steps ``[X, Y, A, B, insertion = 0]`` nearest to ``q`` (each within half a step)."""
+    m = model if model is not None else ISys1Model()
+    st = m.config.steps.as_array()
+    vals = np.array([*q.as_list(), 0.0]) / st
+    if not np.all(np.isfinite(vals)):
+        raise UnreachablePlanError((f"joint values are not finite: {q}",))
+    return [round(float(v)) for v in vals]
+
+
+def joints_from_steps(steps: ArrayLike, model: ISys1Model | None = None) -> JointTarget:
+    """Joint values of a step vector ``[X, Y, A, B]`` or ``[X, Y, A, B, insertion]`` (insertion ignored)."""
+    m = model if model is not None else ISys1Model()
+    a = np.asarray(steps, dtype=np.float64).reshape(-1)
+    if a.shape[0] not in (4, 5) or not np.all(np.isfinite(a)):
+        raise ValueError(f"iSYS1 steps: expected 4 or 5 finite values {list(JOINT_NAMES)}, got {a.tolist()}")
+    q = a[:4] * m.config.steps.as_array()[:4]
+    return JointTarget(*(float(v) for v in q))
+
+
 def joints_setpoint_body(q: JointTarget, model: ISys1Model | None = None) -> dict[str, Any]:
-    """The JOINTS_ message body ``{"q": [X, Y, A, B], "unit": "mm_deg"}``; refuses joints outside the limits."""
+    """The JOINTS_ message body ``{"q": [X, Y, A, B, 0] whole steps, "unit": "steps"}``; refuses joints outside
+    the limits (before and after rounding to steps)."""
     m = model if model is not None else ISys1Model()
     bad = m.check_limits(q)
     if bad:
         raise UnreachablePlanError(bad)
-    return {"q": [round(v, 4) for v in q.as_list()], "unit": SETPOINT_UNIT}
+    steps = joints_to_steps(q, m)
+    bad = m.check_limits(joints_from_steps(steps, m))
+    if bad:
+        raise UnreachablePlanError(bad)
+    return {"q": steps, "unit": SETPOINT_UNIT}
 
 
-def parse_joints_setpoint_body(body: str | Mapping[str, Any]) -> JointTarget:
-    """Inverse of :func:`joints_setpoint_body` with validation of the JSON."""
+def parse_joints_setpoint_body(body: str | Mapping[str, Any], model: ISys1Model | None = None) -> JointTarget:
+    """Inverse of :func:`joints_setpoint_body` with validation of the JSON (whole steps, five joints)."""
     data = json.loads(body) if isinstance(body, str) else dict(body)
     if data.get("unit") != SETPOINT_UNIT:
         raise ValueError(f"iSYS1 set-point: unit must be {SETPOINT_UNIT!r}, got {data.get('unit')!r}")
     q = data.get("q")
     if (
         not isinstance(q, list)
-        or len(q) != 4
-        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in q)
+        or len(q) != len(JOINT_NAMES)
+        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and float(x).is_integer() for x in q)
     ):
-        raise ValueError(f"iSYS1 set-point: q must be four numbers [X mm, Y mm, A deg, B deg], got {q!r}")
-    return JointTarget(*(float(x) for x in q))
+        raise ValueError(f"iSYS1 set-point: q must be five whole steps {list(JOINT_NAMES)}, got {q!r}")
+    return joints_from_steps(q, model)

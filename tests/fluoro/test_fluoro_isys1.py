@@ -73,15 +73,17 @@ def test_reachability_polylines(model: ISys1Model) -> None:
 
 def test_setpoint_body_round_trip_and_refusal(model: ISys1Model) -> None:
     q = JointTarget(1.5, -2.25, 10.0, -5.5)
-    body = joints_setpoint_body(q, model)
-    assert body == {"q": [1.5, -2.25, 10.0, -5.5], "unit": "mm_deg"}
-    assert parse_joints_setpoint_body('{"q": [1.5, -2.25, 10.0, -5.5], "unit": "mm_deg"}') == q
+    body = joints_setpoint_body(q, model)  # whole steps of 0.05 mm / 0.05 deg (static/robots/isys1_like.toml)
+    assert body == {"q": [30, -45, 200, -110, 0], "unit": "steps"}
+    assert parse_joints_setpoint_body('{"q": [30, -45, 200, -110, 0], "unit": "steps"}', model) == q
     with pytest.raises(UnreachablePlanError, match=r"A = \+45\.00 deg"):
         joints_setpoint_body(JointTarget(0, 0, 45.0, 0), model)
     with pytest.raises(ValueError, match="unit"):
+        parse_joints_setpoint_body({"q": [0, 0, 0, 0, 0], "unit": "mm_deg"})
+    with pytest.raises(ValueError, match="five whole steps"):
         parse_joints_setpoint_body({"q": [0, 0, 0, 0], "unit": "steps"})
-    with pytest.raises(ValueError, match="four numbers"):
-        parse_joints_setpoint_body({"q": [0, 0, 0], "unit": "mm_deg"})
+    with pytest.raises(ValueError, match="five whole steps"):
+        parse_joints_setpoint_body({"q": [0, 0, 0.5, 0, 0], "unit": "steps"})
 
 
 def test_bad_config_names_file_and_key(tmp_path) -> None:

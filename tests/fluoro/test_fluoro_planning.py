@@ -89,7 +89,7 @@ def test_end_to_end_on_1024_dicom_images(tmp_path, model, layout) -> None:
     w = target - T[:3, 3]
     assert np.linalg.norm(w - (w @ T[:3, 2]) * T[:3, 2]) < 0.5
     body = joints_setpoint_body(sol.q, model)
-    assert body["unit"] == "mm_deg" and len(body["q"]) == 4
+    assert body["unit"] == "steps" and len(body["q"]) == 5 and all(isinstance(v, int) for v in body["q"])
     # what a panel draws: all in pixels of each image
     extra = {"guide_line": model.guide_line_patient(sol.q, reg.T_patient_layout, 100.0)}
     extra.update(model.reachability_polylines_patient(reg.T_patient_layout, float(sol.target_robot[2])))
