@@ -9,7 +9,7 @@
 * Binds 127.0.0.1 by default; the share button is hidden; dark theme.
 
 Layout: the main panel (right) holds the state, the EMERGENCY button, the per-browser control toggle, the
-guided steps and tabs (Pre-op, Live, View, Log); the left panel holds the 2D views; the 3D scene is the
+guided steps and tabs (Pre-op, Live, View, Log, Fluoroscopy); the left panel holds the 2D views; the 3D scene is the
 patient frame (LPS mm, see :mod:`console.ui.scene`).
 """
 
@@ -27,6 +27,7 @@ from console.panels.base import PanelContext, set_value
 from console.panels.connect import ConnectPanel
 from console.panels.display import DisplayPanel
 from console.panels.emergency import EmergencyPanel
+from console.panels.fluoro import FluoroPanel
 from console.panels.log import LogPanel
 from console.panels.plan import PlanPanel
 from console.panels.preop_steps import RegistrationPanel, VolumePanel
@@ -174,6 +175,8 @@ class ConsoleApp:
         if self._unsubscribe is not None:
             self._unsubscribe()
             self._unsubscribe = None
+        if getattr(self, "fluoro_panel", None) is not None:
+            self.fluoro_panel.close()  # its in-process iSYS1 controller and temp folder
         if self.server is not None:
             self.server.stop()
             self.server = None
@@ -211,6 +214,8 @@ class ConsoleApp:
             gui.add_html(_SHORTCUTS_HTML)
         with tabs.add_tab("Log", viser.Icon.NOTES):
             self.log_panel = LogPanel(ctx)
+        with tabs.add_tab("Fluoroscopy", viser.Icon.RADIOACTIVE):  # two-view C-arm planning, iSYS1-like robot
+            self.fluoro_panel = FluoroPanel(ctx)
         self.slices = SlicesPanel(server)
         gui.main_panel.dock_right()
         gui.main_panel.set_width(430)
