@@ -133,6 +133,7 @@ class FluoroWorkbench:
             if not Path(p).is_file():
                 raise FluoroPanelError(f"no such DICOM file: {p}")
         self.session = FluoroSession.from_dicom(paths)
+        self._close_link()  # a new set-up: the next Align starts a fresh simulated controller
         self.paths = list(paths)
         self.solution = None
         self.alignment = None

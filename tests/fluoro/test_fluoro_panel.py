@@ -70,6 +70,8 @@ def test_workbench_end_to_end(wb: FluoroWorkbench) -> None:
     T = al.T_patient_guide
     w = s.plan.target_patient - T[:3, 3] if s.plan is not None else None
     assert w is not None and np.linalg.norm(w - (w @ T[:3, 2]) * T[:3, 2]) < 0.2
+    again = wb.align()  # a second Align on the same link: CALIBRATION from MANUAL, same set-points, no motion
+    assert again.reported_steps == al.setpoint_steps
     err = wb.true_target_error_mm()
     assert err is not None and err < 1.5
     ov = wb.overlays()
@@ -111,7 +113,13 @@ def test_bad_input_is_named(wb: FluoroWorkbench, tmp_path) -> None:
         wb.load([tmp_path / "a.dcm"])
     with pytest.raises(FluoroPanelError, match="no such DICOM file"):
         wb.load([tmp_path / "a.dcm", tmp_path / "b.dcm"])
-    wb.simulate()
+    paths = wb.simulate()
+    wb.load(paths)  # the same files by path: no simulation truth any more
+    assert wb.sim_scene is None and wb.session is not None and wb.true_target_error_mm() is None
+    bad = tmp_path / "not_dicom.dcm"
+    bad.write_text("not a DICOM file")
+    with pytest.raises((ValueError, OSError)):
+        wb.load([paths[0], bad])
     with pytest.raises(FluoroPanelError, match="outside image 2"):
         wb.mark("entry", 1, 5000.0, 3.0)
     with pytest.raises(FluoroPanelError, match="unknown point"):
