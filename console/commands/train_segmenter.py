@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pos-weight", type=float, default=1.0, help="BCE weight of needle pixels")
     p.add_argument("--init", default=None, help="continue training from this weight file (same architecture)")
+    p.add_argument("--recalibrate", default=None, metavar="WEIGHTS",
+                   help="no training: re-calibrate this weight file's per-kind thresholds / minimum areas on the "
+                        "validation split, re-evaluate, and rewrite weights + model card (training record kept)")
     p.add_argument("--smoke", action="store_true", help="a tiny run: 24/8/8 slices, 1 epoch, a 2-level net")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -74,13 +77,17 @@ def _val_score(ds: SyntheticSet):  # type: ignore[no-untyped-def]
     return score
 
 
-THRESHOLD_GRID = (0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+THRESHOLD_GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
+MIN_AREA_GRID = (3, 6, 10, 15, 20, 30)
 
 
-def calibrate_thresholds(seg: NeedleSegmenter, ds: SyntheticSet) -> tuple[dict[str, float], dict[str, object]]:
-    """Per-kind probability threshold maximising COCO mAP50 + mAP50-95 on the validation split."""
+def calibrate_thresholds(seg: NeedleSegmenter, ds: SyntheticSet
+                         ) -> tuple[dict[str, float], dict[str, int], dict[str, object]]:
+    """Per-kind probability threshold and smallest instance area maximising COCO mAP50 + mAP50-95 on the
+    validation split."""
     probs = [seg.probability(im, k) for im, k in zip(ds.images, ds.kinds, strict=True)]
     best: dict[str, float] = {}
+    best_area: dict[str, int] = {}
     table: dict[str, object] = {}
     for kind in ("axial", "refined"):
         idx = [i for i, k in enumerate(ds.kinds) if k == kind]
@@ -88,18 +95,41 @@ def calibrate_thresholds(seg: NeedleSegmenter, ds: SyntheticSet) -> tuple[dict[s
             continue
         rows = []
         for thr in THRESHOLD_GRID:
-            samples = []
-            for i in idx:
-                dets = instances_from_probability(probs[i], kind, thr, seg.min_area_px, seg.group_px)
-                gt = ds.masks[i]
-                samples.append(EvalSample(kind, tuple(gt.shape), [gt] if gt.any() else [],  # type: ignore[arg-type]
-                                          [d.mask for d in dets], [d.score for d in dets]))
-            r = coco_map(samples)[kind]
-            rows.append({"threshold": thr, "map50": round(r["map50"], 4), "map50_95": round(r["map50_95"], 4)})
-        pick = max(rows, key=lambda row: (row["map50"] + row["map50_95"], -abs(float(row["threshold"]) - 0.5)))
+            for area in MIN_AREA_GRID:
+                samples = []
+                for i in idx:
+                    dets = instances_from_probability(probs[i], kind, thr, area, seg.group_px)
+                    gt = ds.masks[i]
+                    samples.append(EvalSample(kind, tuple(gt.shape), [gt] if gt.any() else [],  # type: ignore
+                                              [d.mask for d in dets], [d.score for d in dets]))
+                r = coco_map(samples)[kind]
+                rows.append({"threshold": thr, "min_area_px": area, "map50": round(r["map50"], 4),
+                             "map50_95": round(r["map50_95"], 4)})
+        pick = max(rows, key=lambda row: (row["map50"] + row["map50_95"], -abs(float(row["threshold"]) - 0.5),
+                                          -float(row["min_area_px"])))
         best[kind] = float(pick["threshold"])
+        best_area[kind] = int(pick["min_area_px"])
         table[kind] = rows
-    return best, table
+    return best, best_area, table
+
+
+def _training_line(tr: object) -> str:
+    """One line per training stage, oldest first (``previous_training`` chains earlier stages)."""
+    stages = []
+    while isinstance(tr, dict):
+        cfg = tr.get("config") or {}
+        assert isinstance(cfg, dict)
+        stages.append(f"{tr.get('epochs_run')} epochs in {tr.get('seconds')} s (best epoch {tr.get('best_epoch')}; "
+                      f"lr {cfg.get('lr')}, crop {cfg.get('crop')}, batch {cfg.get('batch_size')}, "
+                      f"BCE pos_weight {cfg.get('pos_weight', 1.0)})")
+        tr = tr.get("previous_training")
+    if not stages:
+        return "not recorded"
+    return "; then ".join(reversed(stages)) + f". {TRAINING_NOTE}"
+
+
+TRAINING_NOTE = ("Loss BCE + soft Dice per kind; AdamW with warm-up + cosine decay; flips, transposes, "
+                 "needle-biased random crops and gamma as augmentation. Full history in model_card.json.")
 
 
 def _card_md(card: dict[str, object]) -> str:
@@ -116,7 +146,7 @@ def _card_md(card: dict[str, object]) -> str:
         "(axial, refined), BatchNorm folded into the convs at load time; instances = connected components of "
         f"p > {card['threshold']} (lobes within {card['group_px']} px grouped), score = mean probability.",
         f"- Parameters: {card['n_parameters']:,}; file size {card['file_bytes']:,} bytes.",
-        f"- Training: {card['training']}", "",
+        f"- Training: {_training_line(card.get('training'))}", "",
         "## Data (all synthetic, from tracker_core.mrsim; no real scans)", "",
         f"- Slices: {card['data']}",
         "- Labels: the simulator's artefact mask (one instance per slice; needle-free slices have none).",
@@ -162,6 +192,12 @@ def main(args: argparse.Namespace) -> int:
     val_ds = cached_set("val", n_val, cache, workers=args.workers, progress=progress)
     test_ds = cached_set("test", n_test, cache, workers=args.workers, progress=progress)
     t_data = time.perf_counter() - t0
+    if args.recalibrate:
+        net, _ = load_weights(args.recalibrate)
+        old = Path(args.recalibrate).parent / "model_card.json"
+        training = json.loads(old.read_text()).get("training") if old.is_file() else None
+        return _finish(args, net, training, net.config.channels, out, cache, train_ds, val_ds, test_ds, t_data,
+                       best_epoch=(training or {}).get("best_epoch", -1))
     init_state = None
     if args.init:
         init_net, _ = load_weights(args.init)
@@ -173,10 +209,29 @@ def main(args: argparse.Namespace) -> int:
     if args.init and (Path(args.init).parent / "model_card.json").is_file():
         previous = json.loads((Path(args.init).parent / "model_card.json").read_text()).get("training")
     result = train(_arrays(train_ds), cfg, val_fn=_val_score(val_ds), progress=progress)
-    kind_thresholds, calibration = calibrate_thresholds(NeedleSegmenter(result.model), val_ds)
-    weights = save_weights(out / "needle_unet.pt", result.model, kind_thresholds=kind_thresholds, meta={
-        "trained_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "best_epoch": result.best_epoch,
-        "n_train": n_train, "smoke": bool(args.smoke), "initialised_from": args.init})
+    training = {"epochs_run": len(result.history), "best_epoch": result.best_epoch,
+                "seconds": round(result.seconds, 1),
+                "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()
+                           if k != "init_state"},
+                "initialised_from": args.init, "previous_training": previous,
+                "history": result.history, "loss": "BCE + soft Dice (per kind, pooled over the batch)",
+                "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
+                "augmentation": "flips, transposes, crops, gamma"}
+    return _finish(args, result.model, training, channels, out, cache, train_ds, val_ds, test_ds, t_data,
+                   best_epoch=result.best_epoch)
+
+
+def _finish(args: argparse.Namespace, model: NeedleUNet, training: dict[str, object] | None,
+            channels: tuple[int, ...], out: Path, cache: Path, train_ds: SyntheticSet, val_ds: SyntheticSet,
+            test_ds: SyntheticSet, t_data: float, best_epoch: object) -> int:
+    """Calibrate on val, write the weights, evaluate val and test (model and baseline), write the card."""
+    n_train, n_val, n_test = len(train_ds), len(val_ds), len(test_ds)
+    kind_thresholds, kind_areas, calibration = calibrate_thresholds(NeedleSegmenter(model), val_ds)
+    weights = save_weights(out / "needle_unet.pt", model, kind_thresholds=kind_thresholds,
+                           kind_min_area_px=kind_areas, meta={
+        "trained_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "best_epoch": best_epoch,
+        "n_train": n_train, "smoke": bool(args.smoke), "initialised_from": args.init,
+        "recalibrated_from": args.recalibrate})
     seg = load_needle_segmenter(weights, num_threads=args.threads)
     scores: dict[str, dict[str, dict[str, float]]] = {}
     for split, ds in (("val", val_ds), ("test", test_ds)):
@@ -189,20 +244,14 @@ def main(args: argparse.Namespace) -> int:
         (cache / f"{split}_{len(ds)}_coco.json").write_text(json.dumps(ds.to_coco()))
     card: dict[str, object] = {
         "file": weights.name, "file_bytes": weights.stat().st_size, "channels": list(channels),
-        "n_parameters": count_parameters(result.model), "threshold": seg.kind_thresholds or seg.threshold,
+        "n_parameters": count_parameters(model), "threshold": seg.kind_thresholds or seg.threshold,
+        "min_area_px": seg.kind_min_area_px or seg.min_area_px,
         "threshold_calibration_val": calibration, "group_px": seg.group_px,
         "data": {"train": n_train, "val": n_val, "test": n_test, "generation_s": round(t_data, 1),
                  "kinds_train": {k: train_ds.kinds.count(k) for k in ("axial", "refined")},
                  "needle_free_train": int(sum(1 for m in train_ds.masks if not m.any()))},
         "splits": split_ranges_dict(),
-        "training": {"epochs_run": len(result.history), "best_epoch": result.best_epoch,
-                     "seconds": round(result.seconds, 1),
-                     "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()
-                                if k != "init_state"},
-                     "initialised_from": args.init, "previous_training": previous,
-                     "history": result.history, "loss": "BCE + soft Dice (per kind, pooled over the batch)",
-                     "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
-                     "augmentation": "flips, transposes, crops, gamma"},
+        "training": training,
         "scores": scores,
         "timing": {"inference_ms_median_test": scores["test"]["unet"].get("inference_ms_median"),
                    "threads": args.threads, "machine": f"{platform.processor() or platform.machine()}, "

@@ -79,12 +79,15 @@ class NeedleSegmenter:
 
     def __init__(self, model: NeedleUNet, threshold: float = 0.5, min_area_px: int = 3, group_px: int = 2,
                  name: str = "needle-unet", meta: dict[str, object] | None = None,
-                 kind_thresholds: dict[str, float] | None = None) -> None:
+                 kind_thresholds: dict[str, float] | None = None,
+                 kind_min_area_px: dict[str, int] | None = None) -> None:
         self.name = name
         self.config = model.config
         self.threshold = float(threshold)
         #: Per-kind probability thresholds (calibrated on the validation split); ``threshold`` otherwise.
         self.kind_thresholds = {check_kind(k): float(v) for k, v in (kind_thresholds or {}).items()}
+        #: Per-kind smallest instance (pixels), calibrated on the validation split; ``min_area_px`` otherwise.
+        self.kind_min_area_px = {check_kind(k): int(v) for k, v in (kind_min_area_px or {}).items()}
         self.min_area_px = int(min_area_px)
         self.group_px = int(group_px)
         self.meta = dict(meta or {})
@@ -111,14 +114,16 @@ class NeedleSegmenter:
         """Needle detections in ``image`` for ``kind``, best first (see module doc)."""
         prob = self.probability(image, kind)
         thr = self.kind_thresholds.get(kind, self.threshold) if threshold is None else threshold
-        dets = instances_from_probability(prob, kind, thr, self.min_area_px, self.group_px)
+        dets = instances_from_probability(prob, kind, thr, self.kind_min_area_px.get(kind, self.min_area_px),
+                                          self.group_px)
         return roi.filter(dets) if roi is not None else dets
 
 
 # ---------------------------------------------------------------------------------------------- weight files
 def save_weights(path: str | Path, model: NeedleUNet, threshold: float = 0.5, min_area_px: int = 3,
                  group_px: int = 2, meta: dict[str, object] | None = None,
-                 kind_thresholds: dict[str, float] | None = None) -> Path:
+                 kind_thresholds: dict[str, float] | None = None,
+                 kind_min_area_px: dict[str, int] | None = None) -> Path:
     """Write a weight file that :func:`load_segmenter` reads (float32 state dict + plain metadata)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
@@ -127,7 +132,8 @@ def save_weights(path: str | Path, model: NeedleUNet, threshold: float = 0.5, mi
     torch.save({"format": WEIGHTS_FORMAT, "format_version": WEIGHTS_FORMAT_VERSION,
                 "config": model.config.to_dict(), "state_dict": state, "threshold": float(threshold),
                 "min_area_px": int(min_area_px), "group_px": int(group_px), "meta": dict(meta or {}),
-                "kind_thresholds": {k: float(v) for k, v in (kind_thresholds or {}).items()}}, p)
+                "kind_thresholds": {k: float(v) for k, v in (kind_thresholds or {}).items()},
+                "kind_min_area_px": {k: int(v) for k, v in (kind_min_area_px or {}).items()}}, p)
     return p
 
 
@@ -176,6 +182,9 @@ def load_weights(path: str | Path) -> tuple[NeedleUNet, dict[str, object]]:
     if not isinstance(kt, dict) or not all(k in KINDS and isinstance(v, float) and 0.0 < v < 1.0
                                            for k, v in kt.items()):
         raise SegmenterError(f"{p}: 'kind_thresholds' must map {list(KINDS)} to floats in (0, 1), got {kt!r}")
+    ka = blob.get("kind_min_area_px", {})
+    if not isinstance(ka, dict) or not all(k in KINDS and isinstance(v, int) and v >= 0 for k, v in ka.items()):
+        raise SegmenterError(f"{p}: 'kind_min_area_px' must map {list(KINDS)} to non-negative ints, got {ka!r}")
     return model.eval(), blob
 
 
@@ -206,5 +215,6 @@ def load_needle_segmenter(path: str | Path | None = None, num_threads: int | Non
     assert isinstance(thr, float)  # checked in load_weights
     return NeedleSegmenter(model, threshold=thr, min_area_px=min_area, group_px=group,
                            name=f"needle-unet ({p.name})", meta=meta if isinstance(meta, dict) else None,
-                           kind_thresholds=blob.get("kind_thresholds") or None)  # type: ignore[arg-type]
+                           kind_thresholds=blob.get("kind_thresholds") or None,  # type: ignore[arg-type]
+                           kind_min_area_px=blob.get("kind_min_area_px") or None)  # type: ignore[arg-type]
 
