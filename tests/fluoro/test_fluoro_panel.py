@@ -151,3 +151,27 @@ def test_panel_in_the_console_headless() -> None:
         app.stop()
         worker.stop()
     assert p.wb._controller is None  # stopped with the app
+
+
+class _Viewer:
+    """A browser that does not hold control (an id and a notification sink)."""
+
+    client_id = 987
+
+    def __init__(self) -> None:
+        self.notes: list[str] = []
+
+    def add_notification(self, title: str, body: str, **_: object) -> None:
+        self.notes.append(f"{title}: {body}")
+
+
+def test_a_viewer_is_refused() -> None:
+    worker = ProcedureWorker(ProcedureDouble(seed=2), synchronous=True)
+    app = ConsoleApp(worker, refresh_hz=50.0).start()
+    try:
+        p, viewer = app.fluoro_panel, _Viewer()
+        assert not p.run("Simulate two views", lambda: p.wb.simulate(), viewer)  # type: ignore[arg-type]
+        assert p.wb.session is None and any("View only" in n for n in viewer.notes)
+    finally:
+        app.stop()
+        worker.stop()
