@@ -73,7 +73,7 @@ def randomised_scenario(seed: int, *, lesion_kind: str, closed_loop: bool, fast:
     return Scenario(seed=int(seed), lesion=lesion,
                     skip_prob=float(rng.uniform(0.01, 0.04)) if skip_prob is None else skip_prob,
                     step_rate_loaded_hz=200.0 if fast else None, step_rate_unloaded_hz=400.0 if fast else None,
-                    slice_period_s=0.15 if fast else 0.289, volume_duration_s=1.0,
+                    slice_period_s=0.289, volume_duration_s=1.0,
                     closed_loop=closed_loop, faults=(drop,), max_time_s=240.0,
                     source=f"randomised(seed={seed}, lesion={lesion_kind}, closed_loop={closed_loop})")
 

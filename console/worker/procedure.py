@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ from robot_link import (
     NeedleObservation,
     RobotClient,
     RobotError,
+    RobotRefused,
     SerialNeedleRobot,
     load_robot_config,
     plan_correction,
@@ -95,6 +96,14 @@ class ProcedureConfig:
     """False: track and publish estimates but never move the robot (accuracy measurements, observation)."""
     correction: CorrectionPolicy = field(default_factory=CorrectionPolicy)
     tracker: TrackerConfig | None = None
+    axis_sigma_deg: float = 1.5
+    """1-σ error of one needle-axis estimate (docs/benchmarks.md, tracking core), for the miss tolerance."""
+    min_visible_mm: float = 8.0
+    """After a retraction, the needle is re-inserted to at least this depth past the skin so that it stays
+    visible (the paper's initial insertion is 10 mm)."""
+    smoothing_window: int = 6
+    """Estimates since the guide last moved that are averaged into the observation the correction acts on
+    (the needle line does not change while only the insertion joint moves)."""
 
 
 @dataclass
@@ -124,10 +133,12 @@ class BiopsyProcedure:
         self.plan_steps: list[int] | None = None
         self.tracker: ThreeSliceTracker | None = None
         self._assigned: dict[int, list[tuple[SlicePose, int]]] = {}
+        self._window: list[tuple[FloatArray, FloatArray, FloatArray, float]] = []
         self._motion_end = 0.0
         self._robot_lock = threading.Lock()
         # Counters for reports.
         self.n_updates = 0
+        self.n_frames_skipped = 0
         self.n_corrections = 0
         self.n_retractions = 0
         self._misses = 0
@@ -159,6 +170,8 @@ class BiopsyProcedure:
             return self._tracking_step(ctx)
         except ScannerError as exc:
             self._end_safely(ctx, "scanner", f"scanner link lost while tracking: {exc}")
+        except RobotRefused as exc:
+            self._end_safely(ctx, "robot", f"robot refused a command while tracking: {exc}")
         except RobotError as exc:
             self._end_safely(ctx, "robot", f"robot link lost while tracking: {exc}")
         return True
@@ -377,10 +390,27 @@ class BiopsyProcedure:
             return True
         if not c.closed_loop:
             return self._open_loop_step(ctx)
-        frame = links.stream.get(timeout_s=c.frame_timeout_s)
+        first = links.stream.get(timeout_s=c.frame_timeout_s)
+        # Real time: if processing fell behind, only the newest frame of each slice group is worth anything.
+        frames = [first, *links.stream.drain()]
+        latest: dict[int, ScannerFrame] = {}
+        for f in frames:
+            latest[f.slice_group_index] = f
+        self.n_frames_skipped += len(frames) - len(latest)
+        batch = sorted(latest.values(), key=lambda f: f.acquisition_time)
+        for frame in batch:
+            if ctx.state is not State.TRACKING:
+                break
+            self._process_frame(ctx, frame)
+        return True
+
+    def _process_frame(self, ctx: WorkerContext, frame: ScannerFrame) -> None:
+        tracker = self.tracker
+        assert tracker is not None
+        c = self.config
         acq_start = frame.acquisition_time.timestamp() - c.scanner_clock_offset_s - c.acquisition_s
         if acq_start < self._motion_end:
-            return True  # acquired (partly) while the needle moved: not used for anything
+            return  # acquired (partly) while the needle moved: not used for anything
         t0 = time.perf_counter()
         group = self._tracker_group(frame)
         out = tracker.on_frame(group, frame.image, frame.T_patient_pixel, frame.acquisition_time.timestamp())
@@ -393,7 +423,7 @@ class BiopsyProcedure:
             ctx.publish(ev.Fault(source="tracker", reason=out.reason, fatal=False))
             if self._misses >= c.max_consecutive_misses:
                 self._end_safely(ctx, "tracker", f"needle not found in {self._misses} consecutive slices: {out.reason}")
-                return True
+                return
         elif isinstance(out, AxisEvent):
             self._misses = 0
         elif isinstance(out, EstimateEvent):
@@ -401,7 +431,6 @@ class BiopsyProcedure:
             self._on_estimate(ctx, out, frame, proc_ms)
         if ctx.state is State.TRACKING:
             self._apply_geometry()
-        return True
 
     def _on_estimate(self, ctx: WorkerContext, out: EstimateEvent, frame: ScannerFrame, proc_ms: float) -> None:
         links = self.links
@@ -426,14 +455,36 @@ class BiopsyProcedure:
         js = links.robot.joint_state
         if js is None:
             raise RobotError("no JOINT_STATE from the controller")
-        obs = NeedleObservation(est.entry_patient, est.tip_patient, est.axis_patient,
+        self._window.append((np.asarray(est.entry_patient), np.asarray(est.tip_patient),
+                             np.asarray(est.axis_patient), float(est.confidence)))
+        del self._window[:-max(1, c.smoothing_window)]
+        entry, tip_s, axis, conf = self._smoothed()
+        obs = NeedleObservation(entry, tip_s, axis,
                                 timestamp_s=frame.acquisition_time.timestamp() - c.scanner_clock_offset_s,
-                                confidence=float(est.confidence))
+                                confidence=conf)
+        # The predicted miss far from the target is only as good as the axis: widen the tolerance by what the
+        # axis uncertainty (shrinking with the number of averaged estimates) can explain at that distance.
+        ahead = max(float((self.target_patient - tip_s) @ axis), 0.0)
+        sigma = np.radians(c.axis_sigma_deg) / np.sqrt(len(self._window))
+        policy = replace(c.correction, tolerance_mm=c.correction.tolerance_mm + ahead * float(np.tan(sigma)))
         plan = plan_correction(self.robot_model, self.T_patient_robot, js.q, obs, self.target_patient,
-                               policy=c.correction, now_s=time.time())
+                               policy=policy, now_s=time.time())
         self._act(ctx, plan)
         if self.n_updates >= c.max_updates and ctx.state is State.TRACKING:
             self._end_safely(ctx, "tracker", f"target not reached after {self.n_updates} updates")
+
+    def _smoothed(self) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+        """The needle line averaged over the window (entry, unit axis), the latest tip on that line, and the
+        latest confidence."""
+        E = np.array([w[0] for w in self._window])
+        A = np.array([w[2] for w in self._window])
+        A = A * np.sign(A @ A[-1])[:, None]
+        axis = A.mean(axis=0)
+        axis /= float(np.linalg.norm(axis))
+        entry = E.mean(axis=0)
+        tip = self._window[-1][1]
+        tip_on_line = entry + float((tip - entry) @ axis) * axis
+        return entry, tip_on_line, axis, self._window[-1][3]
 
     def _act(self, ctx: WorkerContext, plan: CorrectionPlan) -> None:
         links = self.links
@@ -468,13 +519,44 @@ class BiopsyProcedure:
                 self._end_safely(ctx, "tracker", f"still off target after {self.n_retractions} retractions")
                 return
             self.n_retractions += 1
-            links.robot.insert(float(plan.insert_mm or -c.correction.retract_mm))
-            self._wait_motion(ctx)
+            # Never retract past the guide: the controller would refuse it (out of limits).
+            js = links.robot.joint_state
+            depth = self.robot_model.from_steps(js.q)[-1] if js is not None else c.correction.retract_mm
+            back = min(abs(float(plan.insert_mm or -c.correction.retract_mm)), float(depth))
+            if back > 0:
+                links.robot.insert(-back)
+                self._wait_motion(ctx)
         if plan.joints_setpoint is not None:
-            links.robot.move_joints(plan.joints_setpoint)
+            sp = list(plan.joints_setpoint)
+            js = links.robot.joint_state
+            if js is not None:
+                sp[-1] = int(js.q[-1])  # the insertion joint stays where the retraction left it
+            links.robot.move_joints(sp)
             self._wait_motion(ctx)
+            self._window.clear()  # the needle line changed
         self.n_corrections += 1
+        self._ensure_visible(ctx)
         self._after_motion()
+
+    def _ensure_visible(self, ctx: WorkerContext) -> None:
+        """Re-insert to ``min_visible_mm`` past the skin if a retraction left too little needle in tissue."""
+        links = self._need_links()
+        assert self.T_patient_robot is not None
+        js = links.robot.joint_state
+        if js is None:
+            return
+        q = self.robot_model.from_steps(js.q)
+        guide = self.robot_model.guide_pose(q)
+        g = transform_points(self.T_patient_robot, guide[:3, 3])
+        d = transform_vectors(self.T_patient_robot, guide[:3, 2])
+        tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q))
+        skin = self._skin(g, d)
+        if skin is None:
+            return
+        in_tissue = float((tip - skin) @ d)
+        if in_tissue < self.config.min_visible_mm:
+            links.robot.insert(self.config.min_visible_mm + 2.0 - in_tissue)
+            self._wait_motion(ctx)
 
     def _open_loop_step(self, ctx: WorkerContext) -> bool:
         """Kinematics only: insert to the planned depth in steps, no image feedback."""
@@ -653,6 +735,7 @@ class BiopsyProcedure:
         le = self.last_estimate
         return {
             "n_updates": self.n_updates, "n_corrections": self.n_corrections, "n_retractions": self.n_retractions,
+            "n_frames_skipped": self.n_frames_skipped,
             "final_tip_patient_mm": None if le is None else le.tip_patient,
             "target_patient_mm": None if self.target_patient is None else self.target_patient.tolist(),
             "final_tip_to_target_mm": None if le is None else le.tip_to_target_mm,
