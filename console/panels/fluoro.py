@@ -46,7 +46,7 @@ from tracker_core.fluoro.errors import FluoroError
 from tracker_core.fluoro.phantoms import Scene, build_scene
 from tracker_core.fluoro.sim_carm import SimulatedCArm
 
-from .base import PanelContext, card, esc, set_if_changed
+from .base import PanelContext, card, esc, set_if_changed, set_value
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +54,8 @@ log = logging.getLogger(__name__)
 SIM_ANGLES: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.0), (-90.0, 0.0))
 #: The mark buttons: point · image number.
 MARK_BUTTONS = ("Entry · 1", "Target · 1", "Entry · 2", "Target · 2")
+#: What a click on an image plane in the 3D view does.
+CLICK_MODES = ("fills u, v", "marks entry", "marks target")
 #: Depth (robot z, mm) where reachability is drawn before a plan exists.
 DEFAULT_REACH_DEPTH_MM = 80.0
 
@@ -241,6 +243,28 @@ class FluoroWorkbench:
                 self._tmp = None
 
     # ------------------------------------------------------------------ what is drawn
+    def detector_T_patient_pixel(self, j: int) -> np.ndarray:
+        """Pixel grid of image ``j`` on its detector plane (patient mm): columns 0–1 = one column / row step,
+        column 3 = the centre of pixel (0, 0). From the (refined) projection's back-projection rays at
+        depth SID along the central ray."""
+        s = self._need_session()
+        v = s.views[j]
+        src, dirs = v.rays(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
+        z = v.central_ray_patient
+        pts = src + dirs * (v.sid_mm / (dirs @ z))[:, None]
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 3] = pts[1] - pts[0], pts[2] - pts[0], pts[0]
+        return T
+
+    def pixel_of_click(self, j: int, ray_origin: np.ndarray, ray_direction: np.ndarray) -> tuple[float, float] | None:
+        """Pixel (u, v) of image ``j`` where a click ray (patient mm) meets its detector plane, or None."""
+        from console.ui.picking import ray_hits_plane  # here: console.ui imports the app, which imports this
+
+        with self.lock:
+            s = self._need_session()
+            hit = ray_hits_plane(ray_origin, ray_direction, self.detector_T_patient_pixel(j), s.images[j].shape)
+            return None if hit is None else (hit[1], hit[2])
+
     def true_target_error_mm(self) -> float | None:
         """Simulation only: distance (mm) from the aligned guide axis to the nearest true target ball."""
         if self.sim_scene is None or self.alignment is None:
@@ -463,6 +487,10 @@ class FluoroPanel:
                                              hint="a point already marked in the other image: project onto its line")
             self.snap_ball = gui.add_checkbox("Snap target to ball", True, hint="target only: nearest LoG blob")
             self.set_mark = gui.add_button_group("Set mark at (u, v)", MARK_BUTTONS, hint="point · image")
+            self.click_sets = gui.add_dropdown("Click on a 3D image", CLICK_MODES, initial_value=CLICK_MODES[0],
+                                               hint="the detector planes in the 3D view: a click fills u, v "
+                                                    "(and sets the mark in that image if chosen)")
+            self.look = gui.add_button("Look at the C-arm set-up", icon=viser.Icon.EYE)
             self.marks_info = gui.add_html("")
         with gui.add_folder("Plan and align"):
             self.plan = gui.add_button("Plan path", icon=viser.Icon.ROUTE)
@@ -471,6 +499,12 @@ class FluoroPanel:
             self.align_info = gui.add_html("")
         self.message = gui.add_html("")
         self._drawn = -1
+        self._planes: list[Any] = []
+
+        @self.look.on_click
+        def _(event: Any) -> None:
+            self.look_at_setup(event.client)
+
         self._bind(self.simulate, "Simulate two views", lambda: self.wb.simulate())
         self._bind(self.load, "Load DICOM", self._load)
         self._bind(self.register, "Register", lambda: self.wb.register())
@@ -548,6 +582,75 @@ class FluoroPanel:
         if imgs is not None:
             for h, im in zip(self.images, imgs, strict=True):
                 h.image = im
+            self._scene(imgs)
+
+    def _scene(self, imgs: list[np.ndarray]) -> None:
+        """The two images on their detector planes (clickable), the plan and the guide line, in patient mm."""
+        from console.ui.picking import plane_placement
+
+        sc = self.ctx.server.scene
+        with self.wb.lock:
+            s = self.wb.session
+            if s is None:
+                return
+            geo = [(self.wb.detector_T_patient_pixel(j), s.images[j].shape) for j in range(2)]
+            plan = None if s.plan is None else np.array([[s.plan.entry_patient, s.plan.target_patient]])
+            al = self.wb.alignment
+            guide = None if al is None else al.guide_line_patient[None]
+        for j, ((T, shape), im) in enumerate(zip(geo, imgs, strict=True)):
+            pl = plane_placement(T, shape)
+            if j < len(self._planes):
+                h = self._planes[j]
+                with self.ctx.server.atomic():
+                    h.image = im
+                    h.wxyz, h.position = pl.wxyz, pl.position
+                    h.render_width, h.render_height = pl.render_width, pl.render_height
+                continue
+            h = sc.add_image(f"/fluoro/image{j + 1}", im, pl.render_width, pl.render_height, format="jpeg",
+                             jpeg_quality=85, wxyz=pl.wxyz, position=pl.position, cast_shadow=False,
+                             receive_shadow=False)
+            h.on_click(self._click_cb(j))
+            self._planes.append(h)
+        for name, seg, rgb in (("plan", plan, _RGB["path"]), ("guide", guide, _RGB["guide"])):
+            if seg is None:
+                sc.remove_by_name(f"/fluoro/{name}")
+            else:
+                sc.add_line_segments(f"/fluoro/{name}", seg, rgb, thickness=3.0, thickness_units="screen")
+
+    def _click_cb(self, j: int) -> Callable[[Any], None]:
+        def cb(event: Any) -> None:
+            uv = self.wb.pixel_of_click(j, np.asarray(event.ray_origin), np.asarray(event.ray_direction))
+            if uv is None:
+                return
+            set_value(self.u, round(uv[0], 1))
+            set_value(self.v, round(uv[1], 1))
+            mode = str(self.click_sets.value)
+            if mode == CLICK_MODES[0]:
+                self._message(f"Clicked image {j + 1} at ({uv[0]:.1f}, {uv[1]:.1f}) px")
+                return
+            label = f"{'Entry' if mode == CLICK_MODES[1] else 'Target'} · {j + 1}"
+            self.run(f"Set mark ({label})", lambda: self._mark(label), event.client)
+
+        return cb
+
+    def look_at_setup(self, client: viser.ClientHandle | None = None) -> None:
+        """Point the camera (one browser, or all) at both detector planes from in front of them."""
+        from console.ui.picking import plane_placement
+
+        with self.wb.lock:
+            if self.wb.session is None:
+                return
+            Ts = [self.wb.detector_T_patient_pixel(j) for j in range(2)]
+            shapes = [self.wb.session.images[j].shape for j in range(2)]
+            src = [self.wb.session.views[j].source_patient for j in range(2)]
+        centres = [np.asarray(plane_placement(T, sh).position) for T, sh in zip(Ts, shapes, strict=True)]
+        mid = 0.5 * (centres[0] + centres[1])
+        back = sum((s_ - c) / np.linalg.norm(s_ - c) for s_, c in zip(src, centres, strict=True))
+        eye = mid + 1800.0 * np.asarray(back) / (np.linalg.norm(back) or 1.0)
+        clients = [client] if client is not None else list(self.ctx.server.get_clients().values())
+        for c in clients:
+            c.camera.look_at = (float(mid[0]), float(mid[1]), float(mid[2]))
+            c.camera.position = (float(eye[0]), float(eye[1]), float(eye[2]))
 
     def update(self, _snapshot: object) -> None:
         """The app's refresh hook (the fluoro tab does not follow the MRI worker's state)."""

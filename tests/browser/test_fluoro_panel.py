@@ -5,6 +5,7 @@ page's text shows the RMS, X/Y/A/B, reachability and the reported joints; a scre
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,7 @@ from console.worker import ProcedureWorker
 from tracker_core.fluoro.phantoms import entry_for_target
 
 from .conftest import open_console
-from .helpers import click_button
+from .helpers import click_button, screen_point
 from .procedure_double import ProcedureDouble
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(120)]
@@ -57,6 +58,29 @@ def test_fluoro_simulate_register_plan_align(browser: Any, console: ConsoleApp, 
     scene, ims = wb.sim_scene, wb.sim_images
     assert scene is not None
     target, entry = scene.targets_patient[1], entry_for_target(scene, 1, np.random.default_rng(0))
+    # a mouse click on image 1's detector plane in the 3D view fills (u, v) with that pixel
+    T = wb.detector_T_patient_pixel(0)
+    uv_t = ims[0].view_true.project(target[None])[0]
+    p3d = T[:3, :3] @ np.array([uv_t[0], uv_t[1], 0.0]) + T[:3, 3]
+    src = wb.session.views[0].source_patient if wb.session is not None else None
+    assert src is not None
+    eye = p3d + 0.8 * (src - p3d)
+    assert app.server is not None
+    cam = next(iter(app.server.get_clients().values())).camera
+    cam.up_direction = tuple(-T[:3, 1] / np.linalg.norm(T[:3, 1]))
+    cam.position = tuple(eye)  # position first: setting it afterwards would carry look_at along
+    cam.look_at = tuple(p3d)
+    deadline = time.monotonic() + 10.0
+    while (np.linalg.norm(np.asarray(cam.position) - eye) > 1.0 or np.linalg.norm(np.asarray(cam.look_at) - p3d) > 1.0
+           ) and time.monotonic() < deadline:
+        time.sleep(0.05)  # the browser reports its camera back
+    page.wait_for_timeout(300)
+    x, y = screen_point(app, page, p3d)
+    page.mouse.click(x, y)
+    page.locator("#fluoro-message").filter(has_text="Clicked image 1").wait_for(timeout=10_000)
+    u_box, v_box = page.get_by_label("u (column px)", exact=True), page.get_by_label("v (row px)", exact=True)
+    assert abs(float(u_box.input_value()) - uv_t[0]) < 4.0 and abs(float(v_box.input_value()) - uv_t[1]) < 4.0
+    page.screenshot(path=str(artifacts / "fluoro-3d-click.png"))
     for j in (1, 2):
         for name, p in (("Target", target), ("Entry", entry)):
             uv = ims[j - 1].view_true.project(p[None])[0] + (np.array([0.0, 3.0]) if j == 2 else 0.0)

@@ -175,3 +175,35 @@ def test_a_viewer_is_refused() -> None:
     finally:
         app.stop()
         worker.stop()
+
+
+class _Click:
+    def __init__(self, o: np.ndarray, d: np.ndarray) -> None:
+        self.ray_origin, self.ray_direction, self.client = tuple(o), tuple(d), None
+
+
+def test_click_on_a_detector_plane_gives_the_pixel() -> None:
+    worker = ProcedureWorker(ProcedureDouble(seed=2), synchronous=True)
+    app = ConsoleApp(worker, refresh_hz=50.0).start()
+    try:
+        p = app.fluoro_panel
+        assert p.run("Simulate two views", lambda: p.wb.simulate())
+        assert len(p._planes) == 2  # both images are on their detector planes in the 3D scene
+        for j in range(2):
+            view = p.wb.session.views[j] if p.wb.session is not None else None
+            assert view is not None
+            T = p.wb.detector_T_patient_pixel(j)
+            uv = np.array([300.25, 700.5])
+            on_plane = T[:3, :3] @ np.array([uv[0], uv[1], 0.0]) + T[:3, 3]
+            np.testing.assert_allclose(view.project(on_plane[None])[0], uv, atol=1e-6)  # on the pixel's ray
+            eye = on_plane + np.array([30.0, -900.0, 40.0])  # any ray through the point, from far away
+            d = (on_plane - eye) / np.linalg.norm(on_plane - eye)
+            got = p.wb.pixel_of_click(j, eye, d)
+            assert got is not None and np.allclose(got, uv, atol=1e-6)
+        set_value(p.click_sets, "marks target")
+        p._click_cb(1)(_Click(eye, d))
+        assert p.wb.session is not None and p.wb.session.marks["target"][1] is not None
+        assert abs(float(p.u.value) - 300.2) < 0.2 and abs(float(p.v.value) - 700.5) < 0.2
+    finally:
+        app.stop()
+        worker.stop()
