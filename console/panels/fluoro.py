@@ -266,10 +266,12 @@ class FluoroWorkbench:
             return None if hit is None else (hit[1], hit[2])
 
     def true_target_error_mm(self) -> float | None:
-        """Simulation only: distance (mm) from the aligned guide axis to the nearest true target ball."""
+        """Simulation only: distance (mm) from the guide axis to the nearest true target ball, with the guide
+        where the reported joints put it on the TRUE robot placement (the registration's patient frame carries
+        the C-arm's geometry error; the robot frame does not)."""
         if self.sim_scene is None or self.alignment is None:
             return None
-        T = self.alignment.T_patient_guide
+        T = self.sim_scene.T_patient_robot @ self.model.forward(self.alignment.q_reported)
         w = self.sim_scene.targets_patient - T[:3, 3]
         d = np.linalg.norm(w - np.outer(w @ T[:3, 2], T[:3, 2]), axis=1)
         return float(d.min())

@@ -73,7 +73,7 @@ def test_workbench_end_to_end(wb: FluoroWorkbench) -> None:
     again = wb.align()  # a second Align on the same link: CALIBRATION from MANUAL, same set-points, no motion
     assert again.reported_steps == al.setpoint_steps
     err = wb.true_target_error_mm()
-    assert err is not None and err < 1.5
+    assert err is not None and err < 0.6  # needle axis to the true ball, true robot placement
     ov = wb.overlays()
     for j, d in enumerate(ov):
         g = d["guide_line"]
