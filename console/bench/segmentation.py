@@ -74,6 +74,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     summary["forward_ms_median_1thread"] = round(float(np.median(fwd_ms[1])), 3)
     summary["load_average_1min"] = round(os.getloadavg()[0], 2)
     summary.update(classical.summary(prefix="classical_"))
+    for prefix, rep in (("", unet), ("classical_", classical)):
+        free = [smp for smp in rep.samples if not smp.gt_masks]
+        summary[f"{prefix}needle_free_fp_rate"] = round(
+            sum(1 for smp in free if smp.det_masks) / max(1, len(free)), 4)
     summary.update({"n_slices": len(ds), "n_axial": kinds.count("axial"), "n_refined": kinds.count("refined"),
                     "n_needle_free": int(sum(1 for m in masks if not m.any())), "torch_threads": threads,
                     "weights": str(seg.name), "image_shape": list(ds.images.shape[1:])})

@@ -170,7 +170,12 @@ def _card_md(card: dict[str, object]) -> str:
               "## Limits", "",
               "- Trained and tested on simulated bSSFP slices only; performance on real scanner images is not "
               "validated.",
-              "- One needle per slice in training; several needles in one slice are untested.", ""]
+              "- One needle per slice in training; several needles in one slice are untested.",
+              "- Project targets (COCO mAP50 ≥ 0.95 axial / ≥ 0.98 refined, mAP50-95 ≥ 0.60 / ≥ 0.75) are not "
+              "reached by this model; see the scores above.",
+              "- Some needle-free slices still get a small false detection at the default threshold "
+              "(`bench segmentation` → needle_free_fp_rate); the tracker's ROI filter is meant to remove them.",
+              ""]
     return "\n".join(lines)
 
 

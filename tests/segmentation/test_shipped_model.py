@@ -1,0 +1,98 @@
+"""The shipped weights on freshly generated slices (indices the training, validation and benchmark never used)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracker_core.segmentation import (
+    DEFAULT_WEIGHTS,
+    NeedleSegmenter,
+    RegionOfInterest,
+    load_segmenter,
+)
+from tracker_core.segmentation.dataset import SyntheticSlice, generate_slice
+
+#: Fresh indices of the held-out test split (the benchmark uses 0..n-1 with n ≤ 1000).
+FRESH = range(50_000, 50_032)
+
+
+@pytest.fixture(scope="module")
+def seg() -> NeedleSegmenter:
+    s = load_segmenter()
+    assert isinstance(s, NeedleSegmenter)
+    return s
+
+
+@pytest.fixture(scope="module")
+def fresh() -> list[SyntheticSlice]:
+    return [generate_slice("test", i) for i in FRESH]
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.logical_and(a, b).sum()) / max(1, int(np.logical_or(a, b).sum()))
+
+
+def test_shipped_weights_are_small_and_load_with_weights_only() -> None:
+    assert DEFAULT_WEIGHTS.is_file()
+    assert DEFAULT_WEIGHTS.stat().st_size < 10 * 1024 * 1024
+
+
+@pytest.mark.parametrize("kind", ["axial", "refined"])
+def test_finds_the_needle_in_both_kinds(seg: NeedleSegmenter, fresh: list[SyntheticSlice], kind: str) -> None:
+    # Measured on these 32 held-out slices (docs/segmentation.md): the best detection overlaps the label with
+    # IoU >= 0.3 in 85 % of needle slices and >= 0.5 in 70 %; the floors below leave one slice of slack.
+    with_needle = [s for s in fresh if s.mask.any() and s.kind == kind]
+    assert len(with_needle) >= 10
+    best = []
+    for s in with_needle:
+        dets = seg.segment(s.image, s.kind)
+        best.append(_iou(dets[0].mask, s.mask) if dets else 0.0)
+    located = sum(b >= 0.3 for b in best)
+    matched = sum(b >= 0.5 for b in best)
+    assert located >= 0.75 * len(best), f"{kind}: located {located} of {len(best)} (IoU >= 0.3): {best}"
+    assert matched >= 0.55 * len(best), f"{kind}: matched {matched} of {len(best)} (IoU >= 0.5): {best}"
+
+
+def test_finds_nothing_in_most_needle_free_slices(seg: NeedleSegmenter, fresh: list[SyntheticSlice]) -> None:
+    # Known limit: about one needle-free slice in six still gets a (small) false detection at the default
+    # threshold (bench: needle_free_fp_rate); the tracker's ROI filter is what removes those.
+    free = [s for s in fresh if s.meta["no_needle"]]
+    assert len(free) >= 4
+    with_dets = [int(s.meta["index"]) for s in free if seg.segment(s.image, s.kind)]  # type: ignore[call-overload]
+    assert len(with_dets) <= 1, f"detections in needle-free slices {with_dets}"
+
+
+def test_scanner_uint16_range_gives_the_same_masks(seg: NeedleSegmenter, fresh: list[SyntheticSlice]) -> None:
+    s = next(s for s in fresh if s.kind == "refined" and s.mask.any())
+    as_float = seg.segment(s.image, s.kind)
+    scale = 60000.0 / float(s.image.max())
+    as_u16 = seg.segment((s.image * scale + 200).astype(np.uint16), s.kind)
+    assert len(as_u16) == len(as_float) >= 1
+    assert _iou(as_u16[0].mask, as_float[0].mask) > 0.9
+    assert abs(as_u16[0].score - as_float[0].score) < 0.05
+
+
+def test_roi_filter_drops_the_needle_when_the_robot_says_it_is_elsewhere(
+        seg: NeedleSegmenter, fresh: list[SyntheticSlice]) -> None:
+    s = next(s for s in fresh if s.kind == "refined" and s.mask.any())
+    v, u = np.nonzero(s.mask)
+    far_u = 10.0 if u.mean() > 96 else 180.0
+    elsewhere = RegionOfInterest.from_segment((far_u, 10.0), (far_u, 180.0), 6.0, s.image.shape)
+    # The "predicted needle": the label's principal axis between its extreme projections.
+    q = np.stack([u, v], 1).astype(float)
+    c = q.mean(0)
+    axis = np.linalg.eigh(np.cov((q - c).T))[1][:, -1]
+    t = (q - c) @ axis
+    here = RegionOfInterest.from_segment(c + t.min() * axis, c + t.max() * axis, 8.0, s.image.shape)
+    assert seg.segment(s.image, s.kind, roi=elsewhere) == []
+    kept = seg.segment(s.image, s.kind, roi=here)
+    assert kept and _iou(kept[0].mask, s.mask) >= 0.5
+
+
+def test_classical_baseline_has_the_same_interface(fresh: list[SyntheticSlice]) -> None:
+    base = load_segmenter("classical")
+    s = next(s for s in fresh if s.kind == "axial")
+    dets = base.segment(s.image.astype(np.float64), s.kind)
+    assert all(d.mask.shape == s.image.shape and 0.0 <= d.score <= 1.0 for d in dets)
+    assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
