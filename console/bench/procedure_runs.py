@@ -60,21 +60,22 @@ def random_lesion_centre(rng: np.random.Generator) -> tuple[float, float, float]
 
 def randomised_scenario(seed: int, *, lesion_kind: str, closed_loop: bool, fast: bool = True,
                         skip_prob: float | None = None) -> Scenario:
-    """A biopsy with stepper skipping and a pressure drop during the alignment (documented in
+    """A biopsy with random stepper skipping and whole tooth pitches lost during the alignment (documented in
     docs/benchmarks.md): the kind of fault the paper's correction loop exists for."""
     rng = np.random.default_rng([seed, 7])
     centre = random_lesion_centre(rng)
     lesion = LesionSpec(kind="sphere", center_patient_mm=centre, diameter_mm=5.0) if lesion_kind == "sphere" \
         else LesionSpec(kind="box", center_patient_mm=centre, size_mm=(23.0, 14.0, 7.0))
-    drop = FaultSpec(kind="pressure_drop", after_state="planned",
-                     params={"supply_kPa": float(rng.uniform(150, 240)), "duration_s": 3.0 if fast else 20.0,
-                             "joints": [str(j) for j in rng.choice(["yaw", "pitch", "lateral_x", "height_y"],
-                                                                  size=2, replace=False)]})
+    # Pressure dips during the alignment: three guide joints each lose one to three whole tooth pitches
+    # (2 × cylinders = 4 steps), as the pneumatic steppers do when the supply falls.
+    joints = rng.choice(["yaw", "pitch", "lateral_x", "height_y", "craniocaudal_z"], size=3, replace=False)
+    skips = tuple(FaultSpec(kind="skip", after_state="planned",
+                            params={"joint": str(j), "steps": int(4 * rng.integers(1, 4))}) for j in joints)
     return Scenario(seed=int(seed), lesion=lesion,
-                    skip_prob=float(rng.uniform(0.01, 0.04)) if skip_prob is None else skip_prob,
+                    skip_prob=float(rng.uniform(0.005, 0.02)) if skip_prob is None else skip_prob,
                     step_rate_loaded_hz=200.0 if fast else None, step_rate_unloaded_hz=400.0 if fast else None,
                     slice_period_s=0.289, volume_duration_s=1.0,
-                    closed_loop=closed_loop, faults=(drop,), max_time_s=240.0,
+                    closed_loop=closed_loop, faults=skips, max_time_s=240.0,
                     source=f"randomised(seed={seed}, lesion={lesion_kind}, closed_loop={closed_loop})")
 
 

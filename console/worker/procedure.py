@@ -96,8 +96,15 @@ class ProcedureConfig:
     """False: track and publish estimates but never move the robot (accuracy measurements, observation)."""
     correction: CorrectionPolicy = field(default_factory=CorrectionPolicy)
     tracker: TrackerConfig | None = None
+    fk_direction_sigma_deg: float = 3.0
+    """Trust in the FK needle direction when the tracker fuses it with the image axis (0: no fusion). Fusion
+    steadies the axis of a short needle but biases it toward the FK that skipped steps made wrong."""
     axis_sigma_deg: float = 1.5
-    """1-σ error of one needle-axis estimate (docs/benchmarks.md, tracking core), for the miss tolerance."""
+    """1-σ error of one needle-axis estimate of a deep needle (docs/benchmarks.md, tracking core)."""
+    centre_sigma_mm: float = 0.7
+    """1-σ error of one cross-section centre; with ``axis_baseline_inset_mm`` it sets the axis error of a
+    shallow needle, and so how far the predicted miss can be trusted."""
+    axis_baseline_inset_mm: float = 11.0
     min_visible_mm: float = 8.0
     """After a retraction, the needle is re-inserted to at least this depth past the skin so that it stays
     visible (the paper's initial insertion is 10 mm)."""
@@ -465,7 +472,11 @@ class BiopsyProcedure:
         # The predicted miss far from the target is only as good as the axis: widen the tolerance by what the
         # axis uncertainty (shrinking with the number of averaged estimates) can explain at that distance.
         ahead = max(float((self.target_patient - tip_s) @ axis), 0.0)
-        sigma = np.radians(c.axis_sigma_deg) / np.sqrt(len(self._window))
+        # Two cross-sections (or the refined mask) see the axis over a baseline of about the needle's length in
+        # tissue less the cut insets: the shorter it is, the worse the axis (σ ≈ √2·σ_centre / baseline).
+        baseline = max(float(np.linalg.norm(tip_s - entry)) - c.axis_baseline_inset_mm, 3.0)
+        sigma_one = max(np.radians(c.axis_sigma_deg), float(np.arctan(np.sqrt(2.0) * c.centre_sigma_mm / baseline)))
+        sigma = sigma_one / np.sqrt(len(self._window))
         policy = replace(c.correction, tolerance_mm=c.correction.tolerance_mm + ahead * float(np.tan(sigma)))
         plan = plan_correction(self.robot_model, self.T_patient_robot, js.q, obs, self.target_patient,
                                policy=policy, now_s=time.time())
@@ -651,7 +662,8 @@ class BiopsyProcedure:
             return self.config.tracker
         from tracker_core.tracking import PlannerConfig
 
-        return TrackerConfig(planner=PlannerConfig(cross_section_mode=self.config.cross_section_mode))  # type: ignore[arg-type]
+        return TrackerConfig(planner=PlannerConfig(cross_section_mode=self.config.cross_section_mode),  # type: ignore[arg-type]
+                             prior_direction_sigma_deg=self.config.fk_direction_sigma_deg)
 
     def _load_segmenter(self) -> Any:
         if self._segmenter is None:
