@@ -53,7 +53,12 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict[str, ModuleType | None
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser, modules = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    # Benchmark options are KEY=VALUE words; argparse cannot take them after --report, so collect them here.
+    if unknown and args.command == "bench" and all("=" in u and not u.startswith("-") for u in unknown):
+        args.extra = [*getattr(args, "extra", []), *unknown]
+    elif unknown:
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not args.command:

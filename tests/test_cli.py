@@ -21,3 +21,19 @@ def test_entry_point_runs_as_module():
                           check=False)
     assert proc.returncode == 0
     assert "needle-console" in proc.stdout
+
+
+def test_bench_options_may_follow_the_report_flag():
+    from console.cli import build_parser
+
+    parser, _ = build_parser()
+    args, unknown = parser.parse_known_args(["bench", "hit-rate", "--report", "x.json", "trials=3"])
+    assert unknown == ["trials=3"]
+
+
+def test_unknown_flags_are_still_refused(capsys):
+    import pytest
+
+    with pytest.raises(SystemExit):
+        main(["bench", "hit-rate", "--report", "x.json", "--bogus"])
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
