@@ -27,7 +27,7 @@ def test_bench_options_may_follow_the_report_flag():
     from console.cli import build_parser
 
     parser, _ = build_parser()
-    args, unknown = parser.parse_known_args(["bench", "hit-rate", "--report", "x.json", "trials=3"])
+    _, unknown = parser.parse_known_args(["bench", "hit-rate", "--report", "x.json", "trials=3"])
     assert unknown == ["trials=3"]
 
 
