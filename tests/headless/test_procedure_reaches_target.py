@@ -1,0 +1,44 @@
+"""The whole biopsy, headless, over the real links, reaches the target with skipped steps injected."""
+
+from __future__ import annotations
+
+import pytest
+
+from console.bench.procedure_runs import run_trial
+from console.scenario import FaultSpec, Scenario
+from console.worker import read_log
+
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
+
+
+def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp_path):
+    """One tooth pitch (4 steps, 2°) of the pitch rack is lost while aligning. The closed loop must see it in
+    the images and correct (REREF_, and retract + re-orient when the predicted miss is too large). With the
+    shipped segmenter it reaches the lesion in most runs, not all (docs/benchmarks.md, hit-rate); so this test
+    pins what must hold every time: a claimed success is a real one (the simulator's true tip is inside the
+    lesion), and anything else ends safely with the robot stopped and the reason logged."""
+    sc = Scenario(seed=0, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
+                  faults=(FaultSpec("skip", after_state="planned", params={"joint": "pitch", "steps": 4}),),
+                  max_time_s=200.0)
+    log = tmp_path / "proc.jsonl"
+    rep = run_trial(sc, log_path=log, procedure_overrides={"max_retractions": 10}).report
+    records = read_log(log)
+    assert rep["n_updates"] >= 1 and any(r["event"] == "CorrectionApplied" for r in records)
+    assert records[-1]["event"] == "ProcedureEnded" and records[-1]["outcome"] == rep["outcome"]
+    if rep["reached_target"]:
+        assert rep["truth_tip_in_lesion"], rep
+        assert rep["final_tip_error_mm"] < 5.0, rep
+    else:
+        assert rep["outcome"].startswith("aborted: ") and len(rep["outcome"]) > len("aborted: ")
+        assert rep["robot_state_at_end"] in ("STOP", "EMERGENCY")
+
+
+def test_open_loop_reports_what_kinematics_alone_did(tmp_path):
+    sc = Scenario(seed=0, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
+                  closed_loop=False, faults=(FaultSpec("skip", after_state="planned",
+                                                       params={"joint": "pitch", "steps": 8}),))
+    rep = run_trial(sc).report
+    assert rep["reached_target"] and rep["outcome"] == "reached"  # "reached" the planned depth
+    assert rep["n_corrections"] == 0
+    q_real, q_bel = rep["truth_q_real_steps"], rep["truth_q_believed_steps"]
+    assert q_bel[4] - q_real[4] >= 8, "the lost steps stay lost without image feedback"
