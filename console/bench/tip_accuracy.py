@@ -49,7 +49,11 @@ def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None) -
         reqs = guided_requests(sc)
         for r in reqs[:-1]:
             w.submit(r)
-        w.submit(rq.InsertStep(depth_mm=depth_mm - sc.initial_insert_mm))
+        rest = depth_mm - sc.initial_insert_mm
+        while rest > 1e-6:  # manual insertion steps are at most 30 mm each
+            step = min(rest, 25.0)
+            w.submit(rq.InsertStep(depth_mm=step))
+            rest -= step
         w.submit(reqs[-1])
         if refused:
             raise RuntimeError(f"trial seed={seed}: {refused[0]}")
