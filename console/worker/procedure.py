@@ -552,15 +552,7 @@ class BiopsyProcedure:
     def _ensure_visible(self, ctx: WorkerContext) -> None:
         """Re-insert to ``min_visible_mm`` past the skin if a retraction left too little needle in tissue."""
         links = self._need_links()
-        assert self.T_patient_robot is not None
-        js = links.robot.joint_state
-        if js is None:
-            return
-        q = self.robot_model.from_steps(js.q)
-        guide = self.robot_model.guide_pose(q)
-        g = transform_points(self.T_patient_robot, guide[:3, 3])
-        d = transform_vectors(self.T_patient_robot, guide[:3, 2])
-        tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q))
+        g, d, tip = self._believed_needle()
         skin = self._skin(g, d)
         if skin is None:
             return
@@ -614,16 +606,23 @@ class BiopsyProcedure:
                                   needle_entry_patient=guide, needle_tip_patient=tip, insertion_mm=float(q[-1])))
         return js
 
-    def _gap_to_skin_mm(self) -> float:
-        """Distance from the believed needle tip to the skin along the needle (0 if already in tissue)."""
+    def _believed_needle(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(guide tip, unit needle direction, needle tip) in patient mm from the FK of the believed joints."""
         links = self._need_links()
         assert self.T_patient_robot is not None
         js = links.robot.joint_state
         if js is None:
             raise RobotError("no JOINT_STATE from the controller")
         q = self.robot_model.from_steps(js.q)
-        d = transform_vectors(self.T_patient_robot, self.robot_model.guide_pose(q)[:3, 2])
+        guide = self.robot_model.guide_pose(q)
+        g = transform_points(self.T_patient_robot, guide[:3, 3])
+        d = transform_vectors(self.T_patient_robot, guide[:3, 2])
         tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q))
+        return g, d, tip
+
+    def _gap_to_skin_mm(self) -> float:
+        """Distance from the believed needle tip to the skin along the needle (0 if already in tissue)."""
+        _, d, tip = self._believed_needle()
         skin = self._skin(tip, d)
         if skin is None:
             raise RequestError("the planned needle path never enters tissue in the pre-op volume")
@@ -637,16 +636,7 @@ class BiopsyProcedure:
 
     def _prior(self) -> NeedlePrior:
         """The tracker's kinematic prior: the believed FK needle, entering at the skin of the pre-op volume."""
-        links = self._need_links()
-        assert self.T_patient_robot is not None
-        js = links.robot.joint_state
-        if js is None:
-            raise RobotError("no JOINT_STATE from the controller")
-        q = self.robot_model.from_steps(js.q)
-        guide = self.robot_model.guide_pose(q)
-        g = transform_points(self.T_patient_robot, guide[:3, 3])
-        d = transform_vectors(self.T_patient_robot, guide[:3, 2])
-        tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q))
+        g, d, tip = self._believed_needle()
         skin = self._skin(g, d)
         entry = skin if skin is not None else g
         depth = max(float((tip - entry) @ d), 0.0)
