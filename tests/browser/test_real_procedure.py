@@ -36,7 +36,7 @@ def real_console() -> Iterator[tuple[ConsoleApp, ProcedureWorker, Any]]:
     from console.commands.serve import build_procedure
 
     args = argparse.Namespace(scanner="sim", robot="sim", scanner_ca=None, scanner_insecure=False, licence=None,
-                              scenario=None, segmenter="classical")
+                              scenario=None, segmenter=None)
     procedure, release = build_procedure(args)
     worker = ProcedureWorker(procedure).start()
     app = ConsoleApp(worker).start()
