@@ -29,8 +29,9 @@ pytestmark = [pytest.mark.browser, pytest.mark.timeout(240)]
 
 @pytest.fixture()
 def console() -> Iterator[tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]]:
+    # Frames at about a scanner's pace, so that tracking is still running when the test pauses it.
     double = ProcedureDouble(seed=0, slice_shape=(80, 80), slice_spacing=(1.6, 1.6), advance_mm=4.0,
-                             out_of_process=True)
+                             out_of_process=True, frame_pause_s=0.2)
     worker = ProcedureWorker(double).start()
     app = ConsoleApp(worker).start()
     try:
@@ -137,8 +138,9 @@ def test_guided_flow_to_target(browser: Any, console: tuple[ConsoleApp, Procedur
     # (the page renders its 3D view in software, SwiftShader, on the same loaded cores: that is in the numbers)
     paused = timed_click(page, "Pause", "#ui-ack[data-ack='Pause']", "#worker-state[data-state='paused']")
     _shot(page, artifacts, "06-tracking-paused")
+    # The procedure may reach the target within one UI refresh of resuming, so "tracking" may never be painted.
     resumed = timed_click(page, "Resume tracking", "#ui-ack[data-ack='Resume tracking']",
-                          "#worker-state[data-state='tracking']")
+                          "#worker-state[data-state='tracking'],#worker-state[data-state='target_reached']")
     (artifacts / "responsiveness.json").write_text(json.dumps(
         {"pause": paused, "resume": resumed,
          "note": "button click to DOM change (ms, browser clock) while tracking runs; to_server_ms: click to the "
