@@ -67,13 +67,12 @@ def tracking_periods(n_updates: int, seed: int) -> dict[str, Any]:
         assert proc.links is not None
         rtt = [1000 * r for r in proc.links.scanner.rtt_s]
         w.stop()
-        rendered = [r.render_s for r in getattr(suite.scanner, "records", [])] if suite.scanner else []
     finally:
         suite.stop()
     full = [e.update_period_s for e in est[1:] if e.update_period_s is not None and not e.refined_only]
     refined = [e.update_period_s for e in est[1:] if e.update_period_s is not None and e.refined_only]
     return {"full": full, "refined": refined, "processing_ms": [e.processing_ms for e in est],
-            "segmentation_ms": seg.ms, "rtt_ms": rtt, "render_s": rendered, "n_estimates": len(est)}
+            "segmentation_ms": seg.ms, "rtt_ms": rtt, "n_estimates": len(est)}
 
 
 def _median(x: list[float]) -> float | None:
@@ -92,7 +91,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "processing_ms_p95": float(np.percentile(tp["processing_ms"], 95)) if tp["processing_ms"] else None,
         "segmentation_ms_median": _median(tp["segmentation_ms"]),
         "command_rtt_ms_median": _median(tp["rtt_ms"]),
-        "render_s_median": _median(tp["render_s"]),
         "slice_period_s": 0.289,
         "n_full_updates": len(tp["full"]), "n_refined_updates": len(tp["refined"]),
         "paper_update_period_s_full": 11.98, "paper_update_period_s_refined": 1.63,
