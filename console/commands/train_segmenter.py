@@ -1,6 +1,7 @@
 """``needle-console train-segmenter``: regenerate the synthetic data, train, evaluate, ship weights + model card.
 
-Data is cached under ``--cache-dir`` (gitignored ``out/``) as ``{split}_{n}.npz``; delete it to regenerate.
+Data is cached under ``--cache-dir`` (gitignored ``out/``) as ``{split}_{n}_v{DATASET_VERSION}.npz``; delete it
+to regenerate.
 The weights go to ``--out/needle_unet.pt`` with ``MODEL_CARD.md`` and ``model_card.json`` beside them.
 ``--smoke`` is a tiny end-to-end run (seconds to a minute) that writes to ``out/segmentation/smoke`` unless
 ``--out`` is given, never over the shipped weights.

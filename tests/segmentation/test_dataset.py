@@ -14,7 +14,7 @@ from tracker_core.mrsim import Lesion, MRSimulator, Needle, Phantom, SequencePar
 from tracker_core.segmentation.dataset import SPLITS, SyntheticSet, SyntheticSlice, generate_slice
 
 # Indices of the train split whose kind / needle presence the generator's own random stream fixes.
-NEEDLE_FREE, REFINED, AXIAL = 0, 2, 3
+NEEDLE_FREE, REFINED, AXIAL = 0, 1, 4
 
 
 @pytest.fixture(scope="module")

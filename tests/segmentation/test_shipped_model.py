@@ -14,7 +14,7 @@ from tracker_core.segmentation import (
 from tracker_core.segmentation.dataset import SyntheticSlice, generate_slice
 
 #: Fresh indices of the held-out test split (the benchmark uses 0..n-1 with n ≤ 1000).
-FRESH = range(50_000, 50_032)
+FRESH = range(50_000, 50_048)
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +40,9 @@ def test_shipped_weights_are_small_and_load_with_weights_only() -> None:
 
 @pytest.mark.parametrize("kind", ["axial", "refined"])
 def test_finds_the_needle_in_both_kinds(seg: NeedleSegmenter, fresh: list[SyntheticSlice], kind: str) -> None:
-    # Measured on these 32 held-out slices (docs/segmentation.md): the best detection overlaps the label with
-    # IoU >= 0.3 in 85 % of needle slices and >= 0.5 in 70 %; the floors below leave one slice of slack.
+    # Measured on these 48 held-out slices (docs/segmentation.md): the best detection overlaps the label with
+    # IoU >= 0.3 in 87 % (axial) / 100 % (refined) of needle slices and >= 0.5 in 74 % / 93 %; the floors
+    # below leave slack for a slice or two.
     with_needle = [s for s in fresh if s.mask.any() and s.kind == kind]
     assert len(with_needle) >= 10
     best = []
@@ -55,7 +56,7 @@ def test_finds_the_needle_in_both_kinds(seg: NeedleSegmenter, fresh: list[Synthe
 
 
 def test_finds_nothing_in_most_needle_free_slices(seg: NeedleSegmenter, fresh: list[SyntheticSlice]) -> None:
-    # Known limit: about one needle-free slice in six still gets a (small) false detection at the default
+    # Known limit: one of these 11 needle-free slices still gets a small (7 px) false detection at the default
     # threshold (bench: needle_free_fp_rate); the tracker's ROI filter is what removes those.
     free = [s for s in fresh if s.meta["no_needle"]]
     assert len(free) >= 4

@@ -64,21 +64,24 @@ class SplitRanges:
     p_no_needle: float = 0.15
     p_refined: float = 0.45
     p_fiducials: float = 0.3
+    p_target_lesion: float = 0.35
+    """The lesion is the biopsy target: centred within about its own size of the needle tip, so the tip
+    enters or approaches it (the slices the tracker sees at the end of every insertion)."""
 
+
+_TRAIN_KW: dict[str, object] = dict(
+    gauges=(12, 14, 16, 18, 20), theta_deg=((30.0, 60.0), (72.0, 90.0)), field_T=(1.5, 3.0),
+    TR_ms=((2.8, 4.0), (4.8, 5.2)), flip_deg=((30.0, 50.0), (65.0, 70.0)), bandwidth_hz_per_px=((650.0, 1300.0),),
+    noise_sigma=((2.0, 9.0), (13.0, 15.0)), thickness_mm=((4.0, 6.5),), spacing_mm=((1.25, 1.75),))
 
 SPLITS: dict[str, SplitRanges] = {
-    "train": SplitRanges(
-        gauges=(12, 14, 16, 18, 20), theta_deg=((30.0, 60.0), (72.0, 90.0)), field_T=(1.5, 3.0),
-        TR_ms=((2.8, 4.0),), flip_deg=((30.0, 50.0),), bandwidth_hz_per_px=((650.0, 1300.0),),
-        noise_sigma=((2.0, 9.0),), thickness_mm=((4.0, 6.5),), spacing_mm=((1.25, 1.75),),
-        phantom_seeds=(0, 1000)),
-    "val": SplitRanges(
-        gauges=(12, 14, 16, 18, 20), theta_deg=((30.0, 60.0), (72.0, 90.0)), field_T=(1.5, 3.0),
-        TR_ms=((2.8, 4.0),), flip_deg=((30.0, 50.0),), bandwidth_hz_per_px=((650.0, 1300.0),),
-        noise_sigma=((2.0, 9.0),), thickness_mm=((4.0, 6.5),), spacing_mm=((1.25, 1.75),),
-        phantom_seeds=(1000, 1100)),
-    # Held out: odd gauges, the 60–72° and 20–30° bands, longer TR, higher flip, wider bandwidths, more noise,
-    # thinner and thicker slices, unseen textures.
+    # Training brackets the held-out bands of TR, flip angle and noise from both sides (so the test measures
+    # interpolation into unseen values, not only extrapolation); gauges, angle bands, bandwidths, thicknesses
+    # and textures of the test split lie wholly outside the training ranges.
+    "train": SplitRanges(**_TRAIN_KW, phantom_seeds=(0, 1000)),  # type: ignore[arg-type]
+    "val": SplitRanges(**_TRAIN_KW, phantom_seeds=(1000, 1100)),  # type: ignore[arg-type]
+    # Held out: odd gauges, the 60–72° and 20–30° bands, TR 4.0–4.8 ms, flip 50–65°, wider and narrower
+    # bandwidths, noise 9–13, thinner and thicker slices, unseen textures.
     "test": SplitRanges(
         gauges=(11, 13, 15, 17, 19), theta_deg=((20.0, 30.0), (60.0, 72.0)), field_T=(1.5, 3.0),
         TR_ms=((4.0, 4.8),), flip_deg=((50.0, 65.0),), bandwidth_hz_per_px=((450.0, 650.0), (1300.0, 1500.0)),
@@ -86,6 +89,8 @@ SPLITS: dict[str, SplitRanges] = {
         phantom_seeds=(5000, 6000)),
 }
 
+#: Bumped whenever the generator's output changes, so cached sets of an older generator are not reused.
+DATASET_VERSION = 2
 #: Seed offset per split so no two splits share a random stream.
 SPLIT_SEED: dict[str, int] = {"train": 11, "val": 22, "test": 33}
 SHAPE = (192, 192)
@@ -162,6 +167,7 @@ def generate_slice(split: str, index: int, shape: tuple[int, int] = SHAPE) -> Sy
         lesion = Lesion.sphere(center_patient=lesion_c, diameter_mm=dia)
         lesion_meta = {"shape": "sphere", "center_patient": lesion_c.tolist(), "diameter_mm": dia}
     phantom = Phantom.breast(seed=phantom_seed, lesion=lesion)
+    target_lesion = bool(rng.random() < r.p_target_lesion)
     gauge = int(rng.choice(r.gauges))
     field_T = float(rng.choice(r.field_T))
     theta = _uniform(rng, r.theta_deg)
@@ -177,6 +183,19 @@ def generate_slice(split: str, index: int, shape: tuple[int, int] = SHAPE) -> Sy
             break
     if needle is None or entry is None:
         raise RuntimeError(f"{split}[{index}]: no valid needle pose found in 50 tries")
+    if target_lesion:
+        # The lesion the needle is aimed at: centred on the needle's path within about its own size of the tip
+        # (the tip short of it, inside it, or just through it), the same shape and size as drawn above.
+        les_dia, les_size = lesion_meta.get("diameter_mm"), lesion_meta.get("size_mm")
+        ext = float(les_dia) / 2 if isinstance(les_dia, float) else 0.5 * float(np.min(np.asarray(les_size)))
+        along = float(rng.uniform(-1.0, 1.5)) * ext
+        c_t = needle.tip_patient + along * needle.direction_patient + _perp(needle.direction_patient, rng) \
+            * float(rng.uniform(0.0, 0.6)) * ext
+        if bool(phantom.contains(c_t[None])[0]):
+            lesion = Lesion.sphere(center_patient=c_t, diameter_mm=float(les_dia)) if isinstance(les_dia, float) else \
+                Lesion.box(center_patient=c_t, size_mm=tuple(np.asarray(les_size, dtype=float)))
+            lesion_meta = {**lesion_meta, "center_patient": c_t.tolist(), "target": True}
+            phantom = Phantom.breast(seed=phantom_seed, lesion=lesion)
     direction = needle.direction_patient
     depth = float(np.linalg.norm(needle.tip_patient - entry))
     params = SequenceParams.bssfp_2d(
@@ -312,8 +331,8 @@ def generate_set(split: str, n: int, start: int = 0, workers: int = 1, progress:
 
 
 def cached_set(split: str, n: int, cache_dir: str | Path, workers: int = 1, progress: bool = True) -> SyntheticSet:
-    """:func:`generate_set` cached as ``cache_dir/{split}_{n}.npz`` (regenerated if missing)."""
-    p = Path(cache_dir) / f"{split}_{n}.npz"
+    """:func:`generate_set` cached as ``cache_dir/{split}_{n}_v{DATASET_VERSION}.npz`` (regenerated if missing)."""
+    p = Path(cache_dir) / f"{split}_{n}_v{DATASET_VERSION}.npz"
     if p.is_file():
         log.info("using cached %s", p)
         return SyntheticSet.load(p)
