@@ -311,3 +311,59 @@ def test_round_robin_scanner_with_all_groups_kept_set_from_planned_poses() -> No
     assert kinds.count("axis") >= 4 and len(errors) >= 6
     assert max(errors[1:]) < 1.5
     assert float(np.mean(errors[1:])) < 1.0
+
+
+def _track_to_estimate(trk: ThreeSliceTracker, world: World, max_frames: int = 12) -> EstimateEvent:
+    for _ in range(max_frames):
+        _, ev = _step(trk, world)
+        if isinstance(ev, EstimateEvent):
+            return ev
+    raise AssertionError("no estimate")
+
+
+@pytest.mark.parametrize("odometer", [True, False])
+def test_a_dark_structure_in_line_with_the_tip_does_not_move_the_tip_when_an_odometer_is_kept(odometer: bool) -> None:
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=3)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    ins = 30.0
+
+    def prior() -> NeedlePrior:
+        p = _fk_prior(world, 1.0, 1.0)
+        return NeedlePrior(p.entry_patient, p.direction_patient, world.depth, inserted_mm=ins if odometer else None)
+
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    ev = _track_to_estimate(trk, world)
+    assert ev.estimate.tip_source == "image" and _tip_error(ev, world) < 1.0
+    # Insert 5 mm into a dark lesion just beyond the new tip: the mask runs on through it.
+    world.depth += 5.0
+    ins += 5.0
+    world.blobs = ((world.tip + 3.0 * world.direction, 3.5),)
+    trk.update_prior(prior())
+    ev = _track_to_estimate(trk, world)
+    over = float((ev.estimate.tip_patient - world.tip) @ world.direction)
+    if odometer:
+        assert ev.estimate.tip_source == "kinematics"
+        assert abs(over) < 1.0 and ev.estimate.confidence < 0.9
+    else:  # nothing independent of the joint counts to compare with: the image is taken as it is
+        assert ev.estimate.tip_source == "image" and over > 5.0
+
+
+def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_one_believed() -> None:
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=4)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, max_kinematic_tips=3)
+    ins = 30.0
+
+    def prior() -> NeedlePrior:
+        p = _fk_prior(world, 1.0, 1.0)
+        return NeedlePrior(p.entry_patient, p.direction_patient, world.depth + 10.0 * (ins > 30.0),
+                           inserted_mm=ins)
+
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    assert _track_to_estimate(trk, world).estimate.tip_source == "image"
+    # 10 mm commanded, but the needle did not move (say the insertion rack lost its grip): the image keeps
+    # showing the old tip, 10 mm short of the odometer's prediction.
+    ins += 10.0
+    trk.update_prior(prior())
+    sources = [_track_to_estimate(trk, world).estimate.tip_source for _ in range(4)]
+    # Limited while it could be a partial view, then believed: the same tip, seen again and again.
+    assert sources[:2] == ["kinematics", "kinematics"] and sources[2:] == ["image", "image"]

@@ -53,6 +53,10 @@ class NeedlePrior:
     """Insertion depth past the entry point along ``direction_patient`` (mm, ≥ 0)."""
     lateral_sigma_mm: float = 5.0
     """Expected FK error across the needle (mm): sets the ROI margin and the prior-agreement confidence."""
+    inserted_mm: float | None = None
+    """Odometer: the sum of the insertions commanded so far (mm), if the caller keeps one. Unlike
+    ``depth_mm`` it does not change when joint counts are re-referenced, so the difference between two priors
+    is the insertion that really took place (less the few steps skipping may lose)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "entry_patient", as_point(self.entry_patient, "prior.entry_patient"))
@@ -122,6 +126,10 @@ class NeedleEstimate:
     entry_observed: bool = True
     """False when the needle ran so close to B0 that its shaft left no artifact: the entry is then the
     prior's entry projected on the located axis (the mask is the tip's bloom only)."""
+    tip_source: str = "image"
+    """``"image"``: the tip is the mask's end; ``"kinematics"``: the mask ran on beyond where the needle can
+    be (a dark structure in line with the tip, e.g. the lesion it is entering), so the tip is the last
+    image tip advanced by the robot's insertion since (see ``TrackerConfig.tip_overshoot_mm``)."""
 
     @property
     def length_mm(self) -> float:

@@ -21,7 +21,7 @@ is processed (a frame acquired with a plan one slot old is still used correctly)
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, Protocol
 
 import numpy as np
@@ -103,6 +103,16 @@ class TrackerConfig:
     tip_section_slack_mm: float = 3.0
     """The refined view is incomplete if the tip cross-section saw the needle more than this beyond the
     refined slice's tip."""
+    tip_overshoot_mm: float = 3.0
+    """A refined mask whose tip lies more than this beyond the predicted tip (the last image tip advanced by
+    the insertion commanded since) is running into a dark structure in line with the needle (the lesion it
+    is entering, a duct): stepper skipping only ever loses insertion, so the needle cannot be there. The
+    estimate keeps the image's line and takes the predicted depth (``tip_source="kinematics"``, confidence
+    scaled by ``kinematic_tip_confidence``); see ``_limit_tip``, which also limits tips far short of it."""
+    tip_undershoot_mm: float = 3.0
+    tip_undershoot_fraction: float = 0.2
+    kinematic_tip_confidence: float = 0.8
+    max_kinematic_tips: int = 3
     min_confidence: float = 0.3
     """An estimate below this confidence is reported as a miss (with the estimate as ``partial``)."""
     plane_match_mm: float = 0.5
@@ -201,6 +211,8 @@ class ThreeSliceTracker:
         self._search_results: list[tuple[NeedleEstimate, SlicePose]] = []
         self._updates_since_full = 0
         self._misses = 0
+        self._tip_anchor: tuple[FloatArray, FloatArray, float] | None = None
+        self._rejected_tips: list[float] = []
         self._start_cycle("full")
         if prior is not None:
             self.update_prior(prior)
@@ -224,8 +236,11 @@ class ThreeSliceTracker:
         """The update path of the current cycle."""
         return self._path
 
-    def update_prior(self, prior: NeedlePrior) -> None:
+    def update_prior(self, prior: NeedlePrior, *, guide_moved: bool = False) -> None:
         """Tell the tracker where the robot's FK puts the needle now (after every robot move).
+
+        ``guide_moved``: joints other than the insertion moved since the last call, so the insertion
+        odometer alone no longer predicts the tip (the overshoot limit restarts from the next image tip).
 
         An advance along the needle only moves the planned tip slice; a turn or a shift of the entry beyond
         the reset thresholds (the robot re-oriented, e.g. after a retraction) drops the image estimate and
@@ -235,6 +250,9 @@ class ThreeSliceTracker:
             raise TrackerError(f"prior must be a NeedlePrior, got {type(prior).__name__}")
         ref = self._prior_at_reset
         self._prior = prior
+        if guide_moved:
+            self._tip_anchor = None
+            self._rejected_tips = []
         if ref is None:
             self._prior_at_reset = prior
             return
@@ -246,6 +264,8 @@ class ThreeSliceTracker:
             self._axis = None
             self._estimate = None
             self._estimate_at = -np.inf
+            self._tip_anchor = None
+            self._rejected_tips = []
             self._start_cycle("full")
 
     # ------------------------------------------------------------------ prediction and planning
@@ -416,6 +436,45 @@ class ThreeSliceTracker:
             return None, f"refined slice: {err}"
         return est, ""
 
+    def _limit_tip(self, est: NeedleEstimate) -> NeedleEstimate:
+        """The estimate, with its tip put at the predicted depth if the mask's tip is implausibly far from it
+        (see ``TrackerConfig.tip_overshoot_mm``).
+
+        The prediction is the last tip the image itself gave, advanced by the insertion commanded since (the
+        prior's odometer, ``NeedlePrior.inserted_mm``); without an odometer there is no prediction independent
+        of re-referenced joint counts and nothing is limited. A tip beyond it by more than
+        ``tip_overshoot_mm`` is a dark structure in line with the needle; one short of it by more than
+        ``tip_undershoot_mm`` plus ``tip_undershoot_fraction`` of the insertion since is a needle seen only in
+        part (skipping loses far less insertion than that). After ``max_kinematic_tips`` limited estimates in a
+        row whose own tips agree within ``tip_overshoot_mm`` (a persistent, consistent measurement: more likely
+        a needle the prediction lost than a fault), the image is believed again."""
+        pr, anchor = self._prior, self._tip_anchor
+        c = self.config
+        if pr is None or pr.inserted_mm is None or c.tip_overshoot_mm <= 0 or anchor is None:
+            return self._image_tip(est)
+        tip0, axis0, ins0 = anchor
+        a = est.axis_patient
+        moved = float(pr.inserted_mm - ins0)
+        pred_tip = tip0 + moved * axis0
+        beyond = float((est.tip_patient - pred_tip) @ a)
+        short_limit = c.tip_undershoot_mm + c.tip_undershoot_fraction * abs(moved)
+        if -short_limit <= beyond <= c.tip_overshoot_mm:
+            return self._image_tip(est)
+        self._rejected_tips.append(beyond)
+        recent = self._rejected_tips[-c.max_kinematic_tips:]
+        if len(recent) >= c.max_kinematic_tips and max(recent) - min(recent) <= c.tip_overshoot_mm:
+            return self._image_tip(est)
+        depth = max(float((pred_tip - est.entry_patient) @ a), 0.0)
+        return replace(est, tip_patient=est.entry_patient + depth * a, tip_source="kinematics",
+                       confidence=float(est.confidence * c.kinematic_tip_confidence))
+
+    def _image_tip(self, est: NeedleEstimate) -> NeedleEstimate:
+        pr = self._prior
+        self._rejected_tips = []
+        if pr is not None and pr.inserted_mm is not None:
+            self._tip_anchor = (est.tip_patient.copy(), est.axis_patient.copy(), float(pr.inserted_mm))
+        return est
+
     def _is_whole(self, est: NeedleEstimate) -> tuple[bool, str]:
         c = self.config
         tip_obs = self._cross.get("tip")
@@ -441,6 +500,7 @@ class ThreeSliceTracker:
             self._start_cycle("full")
             return self._miss("refined", f"confidence {est.confidence:.2f} < {self.config.min_confidence}", t,
                               partial=est)
+        est = self._limit_tip(est)
         whole, why = self._is_whole(est)
         if not whole:
             plane = _pose_from_T(T, img.shape[:2])
@@ -448,7 +508,7 @@ class ThreeSliceTracker:
                 self._search_poses = self.planner.search_planes(self.predicted_needle(), plane)
             except PlanningError:
                 self._search_poses = []
-            self._search_results = [(est, plane)]
+            self._search_results = [(est, plane)]  # already limited above
             if self._search_poses:
                 self._start_cycle("search")
                 return self._miss("refined", f"{why}: searching {len(self._search_poses)} neighbouring planes",
@@ -473,7 +533,7 @@ class ThreeSliceTracker:
         self._done("search", idx)
         est, _ = self._locate(img, T)
         if est is not None:
-            self._search_results.append((est, _pose_from_T(T, img.shape[:2])))
+            self._search_results.append((self._limit_tip(est), _pose_from_T(T, img.shape[:2])))
         if self._pending:
             return None
         best, plane = max(self._search_results, key=lambda r: (round(r[0].length_mm, 1), r[0].confidence))
