@@ -71,7 +71,10 @@ def randomised_scenario(seed: int, *, lesion_kind: str, closed_loop: bool, fast:
     joints = rng.choice(["yaw", "pitch", "lateral_x", "height_y", "craniocaudal_z"], size=3, replace=False)
     skips = tuple(FaultSpec(kind="skip", after_state="planned",
                             params={"joint": str(j), "steps": int(4 * rng.integers(1, 4))}) for j in joints)
-    return Scenario(seed=int(seed), lesion=lesion,
+    # The operator's tolerance for the lateral miss: half the lesion's smallest extent, less 0.5 mm (the
+    # box's 7 mm → 3.0 mm, the 5 mm sphere → 2.0 mm).
+    smallest = 5.0 if lesion_kind == "sphere" else 7.0
+    return Scenario(seed=int(seed), lesion=lesion, target_tolerance_mm=smallest / 2 - 0.5,
                     skip_prob=float(rng.uniform(0.005, 0.02)) if skip_prob is None else skip_prob,
                     step_rate_loaded_hz=200.0 if fast else None, step_rate_unloaded_hz=400.0 if fast else None,
                     slice_period_s=0.289, volume_duration_s=1.0,

@@ -158,6 +158,8 @@ class NeedleEstimate(Event):
     processing_ms: float
     update_period_s: float | None = None
     refined_only: bool = False
+    tip_source: str = "image"
+    """``"image"`` or ``"kinematics"`` (the mask ran beyond where the needle can be; see TrackerConfig)."""
     truth_tip_error_mm: float | None = None
 
 

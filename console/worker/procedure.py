@@ -77,7 +77,11 @@ class ProcedureConfig:
     insert_step_mm: float = 5.0
     """Largest insertion between two tracking updates."""
     target_tolerance_mm: float = 2.0
-    """The tip counts as on target when the remaining depth and the predicted lateral miss are within this."""
+    """The predicted lateral miss of the target may be this large and the insertion continues."""
+    depth_tolerance_mm: float = 0.75
+    """The tip counts as on target when the remaining depth along the needle is within this (and the lateral
+    miss within ``target_tolerance_mm``); a last shorter step brings it there, so the needle does not stop
+    up to ``target_tolerance_mm`` short of a small lesion."""
     registration_max_rms_mm: float = 1.0
     max_updates: int = 120
     """Tracking updates before giving up (ABORTED)."""
@@ -109,6 +113,18 @@ class ProcedureConfig:
     """After a retraction, the needle is re-inserted to at least this depth past the skin so that it stays
     visible (the paper's initial insertion is 10 mm)."""
     smoothing_window: int = 6
+    max_reorients_in_place: int = 5
+    """A re-orientation the steppers did imperfectly is corrected by re-orienting again before inserting (no
+    second retraction); this many in a row at the same depth, then ABORTED."""
+    min_estimates_to_reref: int = 3
+    """Joint counts are re-referenced only from an observation averaged over at least this many estimates:
+    one estimate's axis error (1–3° on a shallow needle) is several steps of yaw or pitch."""
+    min_estimates_to_reach: int = 3
+    """The target is declared reached only on at least this many estimates (the needle held still)."""
+    min_estimates_to_retract: int = 3
+    """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
+    estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
+    again (one noisy estimate right after a re-orientation must not trigger the next retraction)."""
     """Estimates since the guide last moved that are averaged into the observation the correction acts on
     (the needle line does not change while only the insertion joint moves)."""
 
@@ -140,7 +156,11 @@ class BiopsyProcedure:
         self.plan_steps: list[int] | None = None
         self.tracker: ThreeSliceTracker | None = None
         self._assigned: dict[int, list[tuple[SlicePose, int]]] = {}
-        self._window: list[tuple[FloatArray, FloatArray, FloatArray, float]] = []
+        self._window: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
+        #: Sum of the insertions this console commanded (mm): advances each windowed tip to "now".
+        self._inserted_mm = 0.0
+        self._reoriented_at_mm: float | None = None
+        self._reorients_in_place = 0
         self._motion_end = 0.0
         self._robot_lock = threading.Lock()
         # Counters for reports.
@@ -338,6 +358,7 @@ class BiopsyProcedure:
         # The paper's 10 mm are into the breast: add the air gap between the guide tip and the skin.
         gap = self._gap_to_skin_mm()
         links.robot.insert(gap + req.depth_mm)
+        self._inserted_mm += gap + req.depth_mm
         self._wait_motion(ctx)
         ctx.set_state(State.INSERTED, f"needle inserted {req.depth_mm:.1f} mm past the skin ({gap:.1f} mm air gap)")
 
@@ -454,7 +475,8 @@ class BiopsyProcedure:
             axis_patient=np.asarray(est.axis_patient).tolist(), confidence=float(est.confidence),
             movement=out.movement.kind if out.movement is not None else "first",
             tip_to_target_mm=float(np.linalg.norm(self.target_patient - tip)), processing_ms=proc_ms,
-            update_period_s=period, refined_only=out.path == "refined_only")
+            update_period_s=period, refined_only=out.path == "refined_only",
+            tip_source=est.tip_source)
         self.last_estimate = event
         ctx.publish(event)
         if not c.act_on_estimates:
@@ -463,20 +485,22 @@ class BiopsyProcedure:
         if js is None:
             raise RobotError("no JOINT_STATE from the controller")
         self._window.append((np.asarray(est.entry_patient), np.asarray(est.tip_patient),
-                             np.asarray(est.axis_patient), float(est.confidence)))
+                             np.asarray(est.axis_patient), float(est.confidence), self._inserted_mm))
         del self._window[:-max(1, c.smoothing_window)]
         entry, tip_s, axis, conf = self._smoothed()
         obs = NeedleObservation(entry, tip_s, axis,
                                 timestamp_s=frame.acquisition_time.timestamp() - c.scanner_clock_offset_s,
                                 confidence=conf)
         # The predicted miss far from the target is only as good as the axis: widen the tolerance by what the
-        # axis uncertainty (shrinking with the number of averaged estimates) can explain at that distance.
+        # axis uncertainty can explain at that distance.
         ahead = max(float((self.target_patient - tip_s) @ axis), 0.0)
         # Two cross-sections (or the refined mask) see the axis over a baseline of about the needle's length in
         # tissue less the cut insets: the shorter it is, the worse the axis (σ ≈ √2·σ_centre / baseline).
         baseline = max(float(np.linalg.norm(tip_s - entry)) - c.axis_baseline_inset_mm, 3.0)
         sigma_one = max(np.radians(c.axis_sigma_deg), float(np.arctan(np.sqrt(2.0) * c.centre_sigma_mm / baseline)))
-        sigma = sigma_one / np.sqrt(len(self._window))
+        # Estimates of a needle that has not moved share most of their error (the same geometry, artifact
+        # and planes), so averaging them does not shrink it by √n.
+        sigma = sigma_one
         policy = replace(c.correction, tolerance_mm=c.correction.tolerance_mm + ahead * float(np.tan(sigma)))
         plan = plan_correction(self.robot_model, self.T_patient_robot, js.q, obs, self.target_patient,
                                policy=policy, now_s=time.time())
@@ -485,16 +509,21 @@ class BiopsyProcedure:
             self._end_safely(ctx, "tracker", f"target not reached after {self.n_updates} updates")
 
     def _smoothed(self) -> tuple[FloatArray, FloatArray, FloatArray, float]:
-        """The needle line averaged over the window (entry, unit axis), the latest tip on that line, and the
-        latest confidence."""
+        """The needle line averaged over the window (entry, unit axis), the tip on that line, and the latest
+        confidence.
+
+        The tip depth is the median over the window of each estimate's depth advanced by the insertion
+        commanded since it (skipping loses a fraction of a step per millimetre, far less than one estimate's
+        error), so a few noisy masks do not move the tip the correction and the "reached" decision act on.
+        """
         E = np.array([w[0] for w in self._window])
         A = np.array([w[2] for w in self._window])
         A = A * np.sign(A @ A[-1])[:, None]
         axis = A.mean(axis=0)
         axis /= float(np.linalg.norm(axis))
         entry = E.mean(axis=0)
-        tip = self._window[-1][1]
-        tip_on_line = entry + float((tip - entry) @ axis) * axis
+        depths = [float((w[1] - entry) @ axis) + (self._inserted_mm - w[4]) for w in self._window]
+        tip_on_line = entry + float(np.median(depths)) * axis
         return entry, tip_on_line, axis, self._window[-1][3]
 
     def _act(self, ctx: WorkerContext, plan: CorrectionPlan) -> None:
@@ -513,19 +542,33 @@ class BiopsyProcedure:
                 self._end_safely(ctx, "tracker", f"{self._holds} consecutive updates unusable: {plan.reason}")
             return
         self._holds = 0
-        if plan.reref_steps is not None:
+        if plan.reref_steps is not None and len(self._window) >= c.min_estimates_to_reref:
             links.robot.rereference(plan.reref_steps)
             self.n_corrections += 1
         if plan.decision == "continue":
             ahead = float(plan.ahead_mm)
-            if ahead <= c.target_tolerance_mm:
-                self._reached(ctx, f"tip within {c.target_tolerance_mm} mm of the target "
-                                   f"(miss {plan.miss_mm:.2f} mm, {ahead:.2f} mm to go)")
+            if ahead <= min(c.depth_tolerance_mm, c.target_tolerance_mm):
+                if len(self._window) < c.min_estimates_to_reach:
+                    return  # hold still and image again: "reached" rests on several estimates, not one
+                self._reached(ctx, f"tip at the target (lateral miss {plan.miss_mm:.2f} mm <= "
+                                   f"{c.target_tolerance_mm} mm, {ahead:.2f} mm to go)")
                 return
             self._move_needle(ctx, min(c.insert_step_mm, ahead))
             return
         # replan / retract: bounded re-orientation (and retraction) from the planner.
-        if plan.decision == "retract":
+        if plan.decision == "retract" and len(self._window) < c.min_estimates_to_retract:
+            return  # look again before retracting: the needle stays still, the next estimates join the window
+        in_place = (plan.decision == "retract" and self._reoriented_at_mm is not None
+                    and self._inserted_mm <= self._reoriented_at_mm + 0.5)
+        if in_place:
+            # Not inserted since the last re-orientation (which the steppers may have done imperfectly):
+            # re-orient again where the needle is, without a further retraction.
+            self._reorients_in_place += 1
+            if self._reorients_in_place > c.max_reorients_in_place:
+                self._end_safely(ctx, "tracker", f"still off target after {self._reorients_in_place - 1} "
+                                                 "re-orientations at the same depth")
+                return
+        elif plan.decision == "retract":
             if self.n_retractions >= c.max_retractions:
                 self._end_safely(ctx, "tracker", f"still off target after {self.n_retractions} retractions")
                 return
@@ -536,6 +579,7 @@ class BiopsyProcedure:
             back = min(abs(float(plan.insert_mm or -c.correction.retract_mm)), float(depth))
             if back > 0:
                 links.robot.insert(-back)
+                self._inserted_mm -= back
                 self._wait_motion(ctx)
         if plan.joints_setpoint is not None:
             sp = list(plan.joints_setpoint)
@@ -545,9 +589,12 @@ class BiopsyProcedure:
             links.robot.move_joints(sp)
             self._wait_motion(ctx)
             self._window.clear()  # the needle line changed
+            self._reoriented_at_mm = self._inserted_mm
+            if not in_place:
+                self._reorients_in_place = 0
         self.n_corrections += 1
         self._ensure_visible(ctx)
-        self._after_motion()
+        self._after_motion(guide_moved=plan.joints_setpoint is not None)
 
     def _ensure_visible(self, ctx: WorkerContext) -> None:
         """Re-insert to ``min_visible_mm`` past the skin if a retraction left too little needle in tissue."""
@@ -559,6 +606,7 @@ class BiopsyProcedure:
         in_tissue = float((tip - skin) @ d)
         if in_tissue < self.config.min_visible_mm:
             links.robot.insert(self.config.min_visible_mm + 2.0 - in_tissue)
+            self._inserted_mm += self.config.min_visible_mm + 2.0 - in_tissue
             self._wait_motion(ctx)
 
     def _open_loop_step(self, ctx: WorkerContext) -> bool:
@@ -590,6 +638,7 @@ class BiopsyProcedure:
         if not np.isfinite(depth_mm) or abs(depth_mm) > 30:
             raise RequestError(f"an insertion step must be within ±30 mm, got {depth_mm}")
         links.robot.insert(float(depth_mm))
+        self._inserted_mm += float(depth_mm)
         self._wait_motion(ctx)
         self._after_motion()
 
@@ -628,9 +677,9 @@ class BiopsyProcedure:
             raise RequestError("the planned needle path never enters tissue in the pre-op volume")
         return float((skin - tip) @ d)
 
-    def _after_motion(self) -> None:
+    def _after_motion(self, guide_moved: bool = False) -> None:
         if self.tracker is not None:
-            self.tracker.update_prior(self._prior())
+            self.tracker.update_prior(self._prior(), guide_moved=guide_moved)
             if self.links is not None:
                 self.links.stream.drain()
 
@@ -640,7 +689,7 @@ class BiopsyProcedure:
         skin = self._skin(g, d)
         entry = skin if skin is not None else g
         depth = max(float((tip - entry) @ d), 0.0)
-        return NeedlePrior(entry, d, depth, lateral_sigma_mm=5.0)
+        return NeedlePrior(entry, d, depth, lateral_sigma_mm=5.0, inserted_mm=self._inserted_mm)
 
     def _skin(self, start: FloatArray, direction: FloatArray) -> FloatArray | None:
         if self.volume is None:
