@@ -158,8 +158,11 @@ class ConsoleModel:
             elif isinstance(e, ev.JointState):
                 self._joints = e
             elif isinstance(e, ev.FrameReceived):
-                self._frames[e.group] = e
-                self._frame_versions[e.group] = self._frame_versions.get(e.group, 0) + 1
+                # Keyed by the role the frame played: the entry and tip views keep their last cross-section
+                # while refined-only updates send the refined plane through every slice group.
+                key = e.group if e.role is None else e.role
+                self._frames[key] = e
+                self._frame_versions[key] = self._frame_versions.get(key, 0) + 1
             elif isinstance(e, ev.NeedleEstimate):
                 self._estimate = e
                 self._hist_t.append(e.t_unix_s - self._t0)

@@ -145,6 +145,10 @@ class FrameReceived(Event):
     image: Any = field(default=None, metadata={"log": False}, repr=False)
     masks: Any = field(default=None, metadata={"log": False}, repr=False)
     score: float | None = None
+    role: int | None = None
+    """The tracker role the frame played, as the slice group of that role (0 entry, 1 tip, 2 refined): in a
+    refined-only update every group carries the refined plane, so ``group`` alone does not say what it shows.
+    None: unknown (the frame's own group)."""
 
 
 @dataclass(frozen=True, kw_only=True)

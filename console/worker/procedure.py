@@ -445,7 +445,7 @@ class BiopsyProcedure:
         proc_ms = 1000 * (time.perf_counter() - t0)
         ctx.publish(ev.FrameReceived(group=frame.slice_group_index, acquired_at_s=frame.acquisition_time.timestamp(),
                                      received_at_s=frame.receive_time_s, T_patient_pixel=frame.T_patient_pixel.tolist(),
-                                     image=frame.image, score=None))
+                                     image=frame.image, score=None, role=group))
         if isinstance(out, MissEvent):
             self._misses += 1
             ctx.publish(ev.Fault(source="tracker", reason=out.reason, fatal=False))
