@@ -69,7 +69,11 @@ def tracking_periods(n_updates: int, seed: int) -> dict[str, Any]:
         w.stop()
     finally:
         suite.stop()
-    full = [e.update_period_s for e in est[1:] if e.update_period_s is not None and not e.refined_only]
+    # A full update's period: from the start of its entry cross-section's acquisition to its estimate, i.e.
+    # the frames it spans plus one slice's acquisition plus the processing of the last frame. (Refined frames
+    # that arrive while a full update still waits for its cross-sections give refined-only estimates.)
+    slice_s = 0.289
+    full = [e.cycle_s + slice_s + e.processing_ms / 1000 for e in est[1:] if not e.refined_only and e.cycle_s > 0]
     refined = [e.update_period_s for e in est[1:] if e.update_period_s is not None and e.refined_only]
     return {"full": full, "refined": refined, "processing_ms": [e.processing_ms for e in est],
             "segmentation_ms": seg.ms, "rtt_ms": rtt, "n_estimates": len(est)}

@@ -162,6 +162,9 @@ class NeedleEstimate(Event):
     processing_ms: float
     update_period_s: float | None = None
     refined_only: bool = False
+    cycle_s: float = 0.0
+    """Acquisition time spanned by the frames of this update (entry cross-section → refined slice for a full
+    update; 0 for a refined-only one): a full update's period is this plus one slice's acquisition."""
     tip_source: str = "image"
     """``"image"`` or ``"kinematics"`` (the mask ran beyond where the needle can be; see TrackerConfig)."""
     truth_tip_error_mm: float | None = None

@@ -475,7 +475,7 @@ class BiopsyProcedure:
             axis_patient=np.asarray(est.axis_patient).tolist(), confidence=float(est.confidence),
             movement=out.movement.kind if out.movement is not None else "first",
             tip_to_target_mm=float(np.linalg.norm(self.target_patient - tip)), processing_ms=proc_ms,
-            update_period_s=period, refined_only=out.path == "refined_only",
+            update_period_s=period, refined_only=out.path == "refined_only", cycle_s=float(out.cycle_s),
             tip_source=est.tip_source)
         self.last_estimate = event
         ctx.publish(event)

@@ -367,3 +367,17 @@ def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_
     sources = [_track_to_estimate(trk, world).estimate.tip_source for _ in range(4)]
     # Limited while it could be a partial view, then believed: the same tip, seen again and again.
     assert sources[:2] == ["kinematics", "kinematics"] and sources[2:] == ["image", "image"]
+
+
+def test_a_full_update_reports_the_acquisition_time_its_frames_span() -> None:
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 35.0, seed=5)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=1), tip_offset=ZERO,
+                            prior=_fk_prior(world))
+    first = _track_to_estimate(trk, world)
+    assert first.path == "full" and first.next_path == "full"
+    assert first.cycle_s == pytest.approx(2 * 0.289, abs=1e-6)  # entry → tip → refined, one slice apart
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=_fk_prior(world))
+    _track_to_estimate(trk, world)
+    refined = _track_to_estimate(trk, world)
+    assert refined.path == "refined_only" and refined.cycle_s == 0.0

@@ -153,6 +153,11 @@ class EstimateEvent:
     plane: SlicePose
     """The plane the estimate was seen in (from the frame's geometry)."""
     acquired_at: float
+    cycle_s: float = 0.0
+    """Acquisition time from the first frame of this update's cycle to the frame that completed it (s): for a
+    full update, entry cross-section → refined slice; 0 for a single-frame update (also a "full" one that a
+    refined frame completed before fresh cross-sections arrived: the round-robin scanner's refined group can
+    come round first, and that frame is used with the axis already known)."""
     kind: Literal["estimate"] = "estimate"
 
 
@@ -346,6 +351,7 @@ class ThreeSliceTracker:
     # ------------------------------------------------------------------ internals
     def _start_cycle(self, path: UpdatePath) -> None:
         self._path = path
+        self._cycle_t0: float | None = None
         if path == "full":
             self._pending = [("entry", 0), ("tip", 0), ("refined", 0)]
             self._updates_since_full = 0
@@ -354,7 +360,9 @@ class ThreeSliceTracker:
         else:
             self._pending = [("search", i) for i in range(len(self._search_poses))]
 
-    def _done(self, purpose: Purpose, idx: int = 0) -> None:
+    def _done(self, purpose: Purpose, idx: int = 0, t: float | None = None) -> None:
+        if t is not None and self._cycle_t0 is None:
+            self._cycle_t0 = t  # the first frame of this update's cycle
         if (purpose, idx) in self._pending:
             self._pending.remove((purpose, idx))
 
@@ -364,7 +372,7 @@ class ThreeSliceTracker:
 
     def _on_cross_section(self, purpose: CrossSectionPurpose, img: NDArray[np.generic], T: FloatArray,
                           t: float) -> TrackerEvent | None:
-        self._done(purpose)
+        self._done(purpose, t=t)
         needle = self.predicted_needle()
         dets = self.segmenter.segment(img, "axial")
         hit = gate_cross_section(dets, T, needle, self.config.roi_margin_mm)
@@ -490,7 +498,7 @@ class ThreeSliceTracker:
                        f"(< {c.whole_fraction:.0%})")
 
     def _on_refined(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
-        self._done("refined")
+        self._done("refined", t=t)
         path = self._path
         est, why = self._locate(img, T)
         if est is None:
@@ -530,7 +538,7 @@ class ThreeSliceTracker:
         return None
 
     def _on_search(self, idx: int, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent | None:
-        self._done("search", idx)
+        self._done("search", idx, t=t)
         est, _ = self._locate(img, T)
         if est is not None:
             self._search_results.append((self._limit_tip(est), _pose_from_T(T, img.shape[:2])))
@@ -557,6 +565,7 @@ class ThreeSliceTracker:
         self._estimate_at = t
         self._estimate_prior_depth = self._prior.depth_mm if self._prior is not None else 0.0
         self._misses = 0
+        cycle_s = t - self._cycle_t0 if self._cycle_t0 is not None else 0.0
         self._updates_since_full += 1
         c = self.config
         s_e, s_t = self.planner.cut_depths(self.predicted_needle().depth_mm)
@@ -565,4 +574,4 @@ class ThreeSliceTracker:
                      or (c.full_every > 0 and self._updates_since_full >= c.full_every))
         nxt: UpdatePath = "full" if need_full else "refined_only"
         self._start_cycle(nxt)
-        return EstimateEvent(est, mv, path, nxt, plane, t)
+        return EstimateEvent(est, mv, path, nxt, plane, t, cycle_s=cycle_s)
