@@ -15,11 +15,13 @@ from tracker_core.segmentation.dataset import SPLITS, SyntheticSet, SyntheticSli
 
 # Indices of the train split whose kind / needle presence the generator's own random stream fixes.
 NEEDLE_FREE, REFINED, AXIAL = 0, 1, 4
+#: A refined slice whose lesion is the biopsy target, placed at the tip.
+TARGET = 6
 
 
 @pytest.fixture(scope="module")
 def slices() -> dict[int, SyntheticSlice]:
-    return {i: generate_slice("train", i) for i in (NEEDLE_FREE, REFINED, AXIAL)}
+    return {i: generate_slice("train", i) for i in (NEEDLE_FREE, REFINED, AXIAL, TARGET)}
 
 
 def _pose(s: SyntheticSlice) -> SlicePose:
@@ -45,9 +47,11 @@ def test_kinds_and_needle_presence(slices: dict[int, SyntheticSlice]) -> None:
     assert slices[AXIAL].kind == "axial" and slices[AXIAL].mask.sum() > 3
 
 
-def test_label_is_the_simulators_artifact_mask_for_the_recorded_scene(slices: dict[int, SyntheticSlice]) -> None:
+@pytest.mark.parametrize("index", [REFINED, TARGET])
+def test_label_is_the_simulators_artifact_mask_for_the_recorded_scene(slices: dict[int, SyntheticSlice],
+                                                                       index: int) -> None:
     # Re-simulate the recorded scene independently with mrsim itself: same image, same mask.
-    s = slices[REFINED]
+    s = slices[index]
     m = s.meta
     needle_meta, seq = m["needle"], m["sequence"]
     assert isinstance(needle_meta, dict) and isinstance(seq, dict)
@@ -68,6 +72,21 @@ def test_label_is_the_simulators_artifact_mask_for_the_recorded_scene(slices: di
                     fiducials_patient=m["fiducials_patient"], noise_seed=int(m["noise_seed"]))  # type: ignore
     assert np.array_equal(res.image, s.image)
     assert np.array_equal(res.artifact_mask, s.mask)
+
+
+def test_a_target_lesion_sits_at_the_needle_tip(slices: dict[int, SyntheticSlice]) -> None:
+    s = slices[TARGET]
+    les, nm = s.meta["lesion"], s.meta["needle"]
+    assert isinstance(les, dict) and isinstance(nm, dict) and les.get("target") is True
+    c, tip, d = (np.asarray(les["center_patient"]), np.asarray(nm["tip_patient"]), np.asarray(nm["direction_patient"]))
+    ext = les["diameter_mm"] / 2 if les["shape"] == "sphere" else min(les["size_mm"]) / 2
+    along = float((c - tip) @ d)
+    across = float(np.linalg.norm((c - tip) - along * d))
+    assert -1.0 * ext - 1e-6 <= along <= 1.5 * ext + 1e-6 and across <= 0.6 * ext + 1e-6
+    assert s.kind == "refined" and s.mask.sum() > 30
+    # Most slices keep a lesion elsewhere (a distractor), about a third have it at the tip.
+    flags = [bool(generate_slice("train", i).meta["lesion"].get("target")) for i in range(40)]  # type: ignore
+    assert 0.15 <= np.mean(flags) <= 0.55
 
 
 def test_refined_label_lies_along_the_true_needle(slices: dict[int, SyntheticSlice]) -> None:
@@ -123,7 +142,7 @@ def test_test_split_draws_from_ranges_training_never_sees() -> None:
 
 
 def test_set_round_trips_and_exports_coco(slices: dict[int, SyntheticSlice], tmp_path: Path) -> None:
-    items = list(slices.values())
+    items = [slices[i] for i in (NEEDLE_FREE, REFINED, AXIAL)]
     ds = SyntheticSet(images=np.stack([s.image for s in items]), masks=np.stack([s.mask for s in items]),
                       kinds=[s.kind for s in items], meta=[s.meta for s in items])
     back = SyntheticSet.load(ds.save(tmp_path / "d.npz"))
