@@ -332,8 +332,9 @@ def test_a_dark_structure_in_line_with_the_tip_does_not_move_the_tip_when_an_odo
         return NeedlePrior(p.entry_patient, p.direction_patient, world.depth, inserted_mm=ins if odometer else None)
 
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    ev = _track_to_estimate(trk, world)
-    assert ev.estimate.tip_source == "image" and _tip_error(ev, world) < 1.0
+    for _ in range(2):  # the second image tip confirms the first
+        ev = _track_to_estimate(trk, world)
+        assert ev.estimate.tip_source == "image" and _tip_error(ev, world) < 1.0
     # Insert 5 mm into a dark lesion just beyond the new tip: the mask runs on through it.
     world.depth += 5.0
     ins += 5.0
@@ -348,6 +349,21 @@ def test_a_dark_structure_in_line_with_the_tip_does_not_move_the_tip_when_an_odo
         assert ev.estimate.tip_source == "image" and over > 5.0
 
 
+def test_a_single_first_image_tip_is_not_a_reference() -> None:
+    # The first estimate after a guide move can be the bad one: a later tip that disagrees replaces it.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=6)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO,
+                            prior=NeedlePrior(_fk_prior(world, 1.0, 1.0).entry_patient,
+                                              _fk_prior(world, 1.0, 1.0).direction_patient, 30.0, inserted_mm=0.0))
+    world.blobs = ((world.tip + 3.0 * world.direction, 3.5),)
+    first = _track_to_estimate(trk, world)
+    assert first.estimate.tip_source == "image" and _tip_error(first, world) > 4.0  # ran on into the blob
+    world.blobs = ()
+    second = _track_to_estimate(trk, world)
+    assert second.estimate.tip_source == "image" and _tip_error(second, world) < 1.0
+
+
 def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_one_believed() -> None:
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=4)
     cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, max_kinematic_tips=3)
@@ -359,7 +375,8 @@ def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_
                            inserted_mm=ins)
 
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    assert _track_to_estimate(trk, world).estimate.tip_source == "image"
+    for _ in range(2):
+        assert _track_to_estimate(trk, world).estimate.tip_source == "image"
     # 10 mm commanded, but the needle did not move (say the insertion rack lost its grip): the image keeps
     # showing the old tip, 10 mm short of the odometer's prediction.
     ins += 10.0

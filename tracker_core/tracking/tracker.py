@@ -217,6 +217,7 @@ class ThreeSliceTracker:
         self._updates_since_full = 0
         self._misses = 0
         self._tip_anchor: tuple[FloatArray, FloatArray, float] | None = None
+        self._anchor_confirmed = False
         self._rejected_tips: list[float] = []
         self._start_cycle("full")
         if prior is not None:
@@ -449,8 +450,9 @@ class ThreeSliceTracker:
         (see ``TrackerConfig.tip_overshoot_mm``).
 
         The prediction is the last tip the image itself gave, advanced by the insertion commanded since (the
-        prior's odometer, ``NeedlePrior.inserted_mm``); without an odometer there is no prediction independent
-        of re-referenced joint counts and nothing is limited. A tip beyond it by more than
+        prior's odometer, ``NeedlePrior.inserted_mm``), trusted once a second image tip has agreed with it;
+        without an odometer there is no prediction independent of re-referenced joint counts and nothing is
+        limited. A tip beyond it by more than
         ``tip_overshoot_mm`` is a dark structure in line with the needle; one short of it by more than
         ``tip_undershoot_mm`` plus ``tip_undershoot_fraction`` of the insertion since is a needle seen only in
         part (skipping loses far less insertion than that). After ``max_kinematic_tips`` limited estimates in a
@@ -467,7 +469,9 @@ class ThreeSliceTracker:
         beyond = float((est.tip_patient - pred_tip) @ a)
         short_limit = c.tip_undershoot_mm + c.tip_undershoot_fraction * abs(moved)
         if -short_limit <= beyond <= c.tip_overshoot_mm:
-            return self._image_tip(est)
+            return self._image_tip(est, confirms=True)
+        if not self._anchor_confirmed:
+            return self._image_tip(est)  # one image tip is no reference: the newer one replaces it
         self._rejected_tips.append(beyond)
         recent = self._rejected_tips[-c.max_kinematic_tips:]
         if len(recent) >= c.max_kinematic_tips and max(recent) - min(recent) <= c.tip_overshoot_mm:
@@ -476,9 +480,11 @@ class ThreeSliceTracker:
         return replace(est, tip_patient=est.entry_patient + depth * a, tip_source="kinematics",
                        confidence=float(est.confidence * c.kinematic_tip_confidence))
 
-    def _image_tip(self, est: NeedleEstimate) -> NeedleEstimate:
+    def _image_tip(self, est: NeedleEstimate, confirms: bool = False) -> NeedleEstimate:
         pr = self._prior
         self._rejected_tips = []
+        # The prediction is trusted once two image tips agree through it (the first could be the bad one).
+        self._anchor_confirmed = confirms
         if pr is not None and pr.inserted_mm is not None:
             self._tip_anchor = (est.tip_patient.copy(), est.axis_patient.copy(), float(pr.inserted_mm))
         return est
