@@ -113,6 +113,8 @@ class ProcedureConfig:
     """After a retraction, the needle is re-inserted to at least this depth past the skin so that it stays
     visible (the paper's initial insertion is 10 mm)."""
     smoothing_window: int = 6
+    """Estimates since the guide last moved that are averaged into the observation the correction acts on
+    (the needle line does not change while only the insertion joint moves)."""
     max_reorients_in_place: int = 5
     """A re-orientation the steppers did imperfectly is corrected by re-orienting again before inserting (no
     second retraction); this many in a row at the same depth, then ABORTED."""
@@ -125,8 +127,6 @@ class ProcedureConfig:
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
     again (one noisy estimate right after a re-orientation must not trigger the next retraction)."""
-    """Estimates since the guide last moved that are averaged into the observation the correction acts on
-    (the needle line does not change while only the insertion joint moves)."""
 
 
 @dataclass
