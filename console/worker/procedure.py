@@ -352,13 +352,12 @@ class BiopsyProcedure:
         ctx.set_state(State.ALIGNED, "needle guide at the planned pose")
 
     def _on_InitialInsert(self, req: rq.InitialInsert, ctx: WorkerContext) -> None:
-        links = self._need_links()
+        self._need_links()
         if not 0 < req.depth_mm <= 30:
             raise RequestError(f"initial insertion must be in (0, 30] mm, got {req.depth_mm}")
         # The paper's 10 mm are into the breast: add the air gap between the guide tip and the skin.
         gap = self._gap_to_skin_mm()
-        links.robot.insert(gap + req.depth_mm)
-        self._inserted_mm += gap + req.depth_mm
+        self._insert(gap + req.depth_mm)
         self._wait_motion(ctx)
         ctx.set_state(State.INSERTED, f"needle inserted {req.depth_mm:.1f} mm past the skin ({gap:.1f} mm air gap)")
 
@@ -578,8 +577,7 @@ class BiopsyProcedure:
             depth = self.robot_model.from_steps(js.q)[-1] if js is not None else c.correction.retract_mm
             back = min(abs(float(plan.insert_mm or -c.correction.retract_mm)), float(depth))
             if back > 0:
-                links.robot.insert(-back)
-                self._inserted_mm -= back
+                self._insert(-back)
                 self._wait_motion(ctx)
         if plan.joints_setpoint is not None:
             sp = list(plan.joints_setpoint)
@@ -598,15 +596,14 @@ class BiopsyProcedure:
 
     def _ensure_visible(self, ctx: WorkerContext) -> None:
         """Re-insert to ``min_visible_mm`` past the skin if a retraction left too little needle in tissue."""
-        links = self._need_links()
+        self._need_links()
         g, d, tip = self._believed_needle()
         skin = self._skin(g, d)
         if skin is None:
             return
         in_tissue = float((tip - skin) @ d)
         if in_tissue < self.config.min_visible_mm:
-            links.robot.insert(self.config.min_visible_mm + 2.0 - in_tissue)
-            self._inserted_mm += self.config.min_visible_mm + 2.0 - in_tissue
+            self._insert(self.config.min_visible_mm + 2.0 - in_tissue)
             self._wait_motion(ctx)
 
     def _open_loop_step(self, ctx: WorkerContext) -> bool:
@@ -634,13 +631,17 @@ class BiopsyProcedure:
 
     # ------------------------------------------------------------------ helpers
     def _move_needle(self, ctx: WorkerContext, depth_mm: float) -> None:
-        links = self._need_links()
+        self._need_links()
         if not np.isfinite(depth_mm) or abs(depth_mm) > 30:
             raise RequestError(f"an insertion step must be within ±30 mm, got {depth_mm}")
-        links.robot.insert(float(depth_mm))
-        self._inserted_mm += float(depth_mm)
+        self._insert(float(depth_mm))
         self._wait_motion(ctx)
         self._after_motion()
+
+    def _insert(self, depth_mm: float) -> None:
+        """INSERT_ (negative: retract), counted on the insertion odometer the tracker's tip check relies on."""
+        self._need_links().robot.insert(depth_mm)
+        self._inserted_mm += depth_mm
 
     def _wait_motion(self, ctx: WorkerContext) -> JointState:
         links = self._need_links()
