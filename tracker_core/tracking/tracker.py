@@ -42,6 +42,9 @@ from .roi_gate import DetectionLike, gate_cross_section, gate_refined
 from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner
 
 Purpose = Literal["entry", "tip", "refined", "search"]
+#: How an estimate's tip relates to the odometer prediction ("image": no usable reference, or believed again;
+#: "agrees"; "limited": replaced by the prediction) and how far beyond it the image tip lay (mm).
+TipVerdict = tuple[Literal["image", "agrees", "limited"], float]
 UpdatePath = Literal["full", "refined_only", "search"]
 
 
@@ -213,7 +216,7 @@ class ThreeSliceTracker:
         self._path: UpdatePath = "full"
         self._pending: list[tuple[Purpose, int]] = []
         self._search_poses: list[SlicePose] = []
-        self._search_results: list[tuple[NeedleEstimate, SlicePose]] = []
+        self._search_results: list[tuple[NeedleEstimate, SlicePose, TipVerdict]] = []
         self._updates_since_full = 0
         self._misses = 0
         self._tip_anchor: tuple[FloatArray, FloatArray, float] | None = None
@@ -445,23 +448,23 @@ class ThreeSliceTracker:
             return None, f"refined slice: {err}"
         return est, ""
 
-    def _limit_tip(self, est: NeedleEstimate) -> NeedleEstimate:
+    def _limit_tip(self, est: NeedleEstimate) -> tuple[NeedleEstimate, TipVerdict]:
         """The estimate, with its tip put at the predicted depth if the mask's tip is implausibly far from it
-        (see ``TrackerConfig.tip_overshoot_mm``).
+        (see ``TrackerConfig.tip_overshoot_mm``), and the verdict :meth:`_accept` books if the estimate is used.
 
-        The prediction is the last tip the image itself gave, advanced by the insertion commanded since (the
-        prior's odometer, ``NeedlePrior.inserted_mm``), trusted once a second image tip has agreed with it;
-        without an odometer there is no prediction independent of re-referenced joint counts and nothing is
-        limited. A tip beyond it by more than
-        ``tip_overshoot_mm`` is a dark structure in line with the needle; one short of it by more than
-        ``tip_undershoot_mm`` plus ``tip_undershoot_fraction`` of the insertion since is a needle seen only in
-        part (skipping loses far less insertion than that). After ``max_kinematic_tips`` limited estimates in a
-        row whose own tips agree within ``tip_overshoot_mm`` (a persistent, consistent measurement: more likely
-        a needle the prediction lost than a fault), the image is believed again."""
+        The prediction is the last accepted image tip, advanced by the insertion commanded since (the prior's
+        odometer, ``NeedlePrior.inserted_mm``), trusted once a second image tip has agreed with it; without an
+        odometer there is no prediction independent of re-referenced joint counts and nothing is limited. A
+        tip beyond it by more than ``tip_overshoot_mm`` is a dark structure in line with the needle; one short
+        of it by more than ``tip_undershoot_mm`` plus ``tip_undershoot_fraction`` of the insertion since is a
+        needle seen only in part (skipping loses far less insertion than that). After ``max_kinematic_tips``
+        limited estimates in a row whose own tips agree within ``tip_overshoot_mm`` (a persistent, consistent
+        measurement: more likely a needle the prediction lost than a fault), the image is believed again.
+        Pure: nothing changes until the estimate is accepted (a search plane's or a partial view's does not)."""
         pr, anchor = self._prior, self._tip_anchor
         c = self.config
         if pr is None or pr.inserted_mm is None or c.tip_overshoot_mm <= 0 or anchor is None:
-            return self._image_tip(est)
+            return est, ("image", 0.0)
         tip0, axis0, ins0 = anchor
         a = est.axis_patient
         moved = float(pr.inserted_mm - ins0)
@@ -469,25 +472,28 @@ class ThreeSliceTracker:
         beyond = float((est.tip_patient - pred_tip) @ a)
         short_limit = c.tip_undershoot_mm + c.tip_undershoot_fraction * abs(moved)
         if -short_limit <= beyond <= c.tip_overshoot_mm:
-            return self._image_tip(est, confirms=True)
+            return est, ("agrees", beyond)
         if not self._anchor_confirmed:
-            return self._image_tip(est)  # one image tip is no reference: the newer one replaces it
-        self._rejected_tips.append(beyond)
-        recent = self._rejected_tips[-c.max_kinematic_tips:]
+            return est, ("image", beyond)  # one image tip is no reference: the newer one replaces it
+        recent = [*self._rejected_tips, beyond][-c.max_kinematic_tips:]
         if len(recent) >= c.max_kinematic_tips and max(recent) - min(recent) <= c.tip_overshoot_mm:
-            return self._image_tip(est)
+            return est, ("image", beyond)
         depth = max(float((pred_tip - est.entry_patient) @ a), 0.0)
         return replace(est, tip_patient=est.entry_patient + depth * a, tip_source="kinematics",
-                       confidence=float(est.confidence * c.kinematic_tip_confidence))
+                       confidence=float(est.confidence * c.kinematic_tip_confidence)), ("limited", beyond)
 
-    def _image_tip(self, est: NeedleEstimate, confirms: bool = False) -> NeedleEstimate:
-        pr = self._prior
+    def _book_tip(self, est: NeedleEstimate, verdict: TipVerdict) -> None:
+        """Update the odometer reference with an accepted estimate's tip verdict (see :meth:`_limit_tip`)."""
+        kind, beyond = verdict
+        if kind == "limited":
+            self._rejected_tips.append(beyond)
+            return
         self._rejected_tips = []
         # The prediction is trusted once two image tips agree through it (the first could be the bad one).
-        self._anchor_confirmed = confirms
+        self._anchor_confirmed = kind == "agrees"
+        pr = self._prior
         if pr is not None and pr.inserted_mm is not None:
             self._tip_anchor = (est.tip_patient.copy(), est.axis_patient.copy(), float(pr.inserted_mm))
-        return est
 
     def _is_whole(self, est: NeedleEstimate) -> tuple[bool, str]:
         c = self.config
@@ -514,7 +520,7 @@ class ThreeSliceTracker:
             self._start_cycle("full")
             return self._miss("refined", f"confidence {est.confidence:.2f} < {self.config.min_confidence}", t,
                               partial=est)
-        est = self._limit_tip(est)
+        est, verdict = self._limit_tip(est)
         whole, why = self._is_whole(est)
         if not whole:
             plane = _pose_from_T(T, img.shape[:2])
@@ -522,14 +528,14 @@ class ThreeSliceTracker:
                 self._search_poses = self.planner.search_planes(self.predicted_needle(), plane)
             except PlanningError:
                 self._search_poses = []
-            self._search_results = [(est, plane)]  # already limited above
+            self._search_results = [(est, plane, verdict)]
             if self._search_poses:
                 self._start_cycle("search")
                 return self._miss("refined", f"{why}: searching {len(self._search_poses)} neighbouring planes",
                                   t, partial=est)
             self._start_cycle("full")
             return self._miss("refined", why, t, partial=est)
-        return self._accept(est, _pose_from_T(T, img.shape[:2]), path, t)
+        return self._accept(est, _pose_from_T(T, img.shape[:2]), path, t, verdict)
 
     def _match_search(self, T: FloatArray, shape: tuple[int, ...]) -> int | None:
         n, _ = _plane_of(T)
@@ -547,10 +553,12 @@ class ThreeSliceTracker:
         self._done("search", idx, t=t)
         est, _ = self._locate(img, T)
         if est is not None:
-            self._search_results.append((self._limit_tip(est), _pose_from_T(T, img.shape[:2])))
+            limited, verdict = self._limit_tip(est)
+            self._search_results.append((limited, _pose_from_T(T, img.shape[:2]), verdict))
         if self._pending:
             return None
-        best, plane = max(self._search_results, key=lambda r: (round(r[0].length_mm, 1), r[0].confidence))
+        best, plane, verdict = max(self._search_results,
+                                   key=lambda r: (round(r[0].length_mm, 1), r[0].confidence))
         n_planes = len(self._search_poses) + 1
         self._search_poses = []
         self._search_results = []
@@ -561,10 +569,11 @@ class ThreeSliceTracker:
             self._start_cycle("full")
             return self._miss("search", f"not seen whole in {n_planes} planes: {why}", t, partial=best)
         # The best neighbour tells us the needle left the plane: re-estimate the orientation next.
-        return self._accept(best, plane, "search", t, force_full=True)
+        return self._accept(best, plane, "search", t, verdict, force_full=True)
 
-    def _accept(self, est: NeedleEstimate, plane: SlicePose, path: UpdatePath, t: float,
+    def _accept(self, est: NeedleEstimate, plane: SlicePose, path: UpdatePath, t: float, verdict: TipVerdict,
                 force_full: bool = False) -> EstimateEvent:
+        self._book_tip(est, verdict)
         prev = self._estimate
         mv = analyse_movement(prev, est, self.config.movement) if prev is not None else None
         self._estimate = est
