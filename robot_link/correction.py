@@ -89,12 +89,6 @@ class CorrectionPolicy:
     max_reorient_steps: int = 40
     #: Prior 1-σ on each offset (steps): keeps unobservable combinations at the believed value.
     prior_sigma_steps: float = 200.0
-    #: Combinations of the fitted joints that the image sees this many times less well than the best
-    #: observed one are held at the believed value (truncated SVD): a nearly unobservable combination (the
-    #: guide sliding along a needle that is almost parallel to a linear axis, while inserting less) would
-    #: otherwise turn image noise into large offsets, and re-referencing them update after update walks the
-    #: believed counts away from the real ones.
-    weak_direction_ratio: float = 0.2
     #: Offsets smaller than this (steps, after rounding) are not re-referenced: below it they are image noise
     #: (a step is 0.25–0.5 mm or deg), and re-referencing noise each update is a random walk.
     reref_deadband_steps: int = 2
@@ -154,7 +148,6 @@ def _joint_indices(robot: SerialNeedleRobot, joints: ArrayLike | None) -> list[i
 def estimate_offsets(
     robot: SerialNeedleRobot, T_patient_robot: ArrayLike, q_believed_steps: ArrayLike, obs: NeedleObservation,
     *, suspect_joints: ArrayLike | None = None, prior_sigma_steps: float = 200.0,
-    weak_direction_ratio: float = 0.0,
 ) -> OffsetEstimate:
     """Least-squares joint offsets (steps) that move the FK needle onto the imaged one."""
     T_pr = check_transform(T_patient_robot, "T_patient_robot")
@@ -183,20 +176,15 @@ def estimate_offsets(
 
     res = least_squares(resid, np.zeros(len(idx)), method="trf", x_scale=1.0, xtol=1e-12, ftol=1e-12,
                         gtol=1e-12, max_nfev=200)
-    x = res.x
+    off = np.zeros(robot.n)
+    off[idx] = res.x
+    g = geom(res.x) / w
+    rms = float(np.sqrt(np.mean(g[:6] ** 2)))
     # Observability: singular directions of the geometric Jacobian among the fitted joints.
-    J = res.jac[: len(geom(x))]
+    J = res.jac[: len(g)]
     _, s, Vt = np.linalg.svd(J, full_matrices=True)
     s_full = np.zeros(len(idx))
     s_full[: len(s)] = s
-    if weak_direction_ratio > 0:
-        good = s_full >= weak_direction_ratio * max(float(s_full.max()), 1e-12)
-        V = Vt[good].T
-        x = V @ (V.T @ x)
-    off = np.zeros(robot.n)
-    off[idx] = x
-    g = geom(x) / w
-    rms = float(np.sqrt(np.mean(g[:6] ** 2)))
     tol = 1e-4 * max(float(s_full.max()), 1e-12)
     names = [robot.joint_names[i] for i in idx]
     unobs = tuple(
@@ -224,7 +212,7 @@ def plan_correction(
         return CorrectionPlan("hold", f"confidence {obs.confidence:.2f} below {pol.min_confidence}", None, None,
                               False, float("nan"), float("nan"))
     est = estimate_offsets(robot, T_patient_robot, qb, obs, suspect_joints=suspect_joints,
-                           prior_sigma_steps=pol.prior_sigma_steps, weak_direction_ratio=pol.weak_direction_ratio)
+                           prior_sigma_steps=pol.prior_sigma_steps)
     if est.fit_residual_mm > pol.max_fit_residual_mm:
         return CorrectionPlan(
             "hold", f"the model cannot explain the observation (fit residual {est.fit_residual_mm:.2f} mm)", est,
