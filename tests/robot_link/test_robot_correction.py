@@ -187,3 +187,18 @@ def test_observation_validation() -> None:
         NeedleObservation(np.zeros(3), np.ones(3), np.zeros(3), 0.0, 0.5)
     with pytest.raises(ValueError, match="tip_patient"):
         NeedleObservation(np.zeros(3), [1, 2], np.ones(3), 0.0, 0.5)
+
+
+def test_offsets_under_the_deadband_are_not_re_referenced(controller: SimController) -> None:
+    q_real = [40, -20, 12, 20, -14, 120]
+    for lost, rerefs in ((1, False), (2, True), (3, True)):
+        q_bel = [*q_real[:3], q_real[3] + lost, *q_real[4:]]
+        tr = _truth_at(controller, q_real, q_bel)
+        target = tr.tip_patient_mm + 20.0 * needle_from_truth(tr)[1]
+        plan = plan_correction(ROBOT, tr.T_patient_robot, tr.q_believed, observe(tr), target,
+                               suspect_joints=["yaw"])
+        assert plan.estimate is not None and round(float(plan.estimate.offset_steps[3])) == -lost
+        if rerefs:
+            assert plan.reref_steps == q_real, lost
+        else:  # one step of yaw is within an estimate's noise: the believed count stays
+            assert plan.reref_steps is None, lost
