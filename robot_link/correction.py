@@ -7,7 +7,9 @@ observe. An imaged needle fixes 5 numbers (its line: 4, the tip along it: 1); mo
 needle while inserting less leaves the image unchanged, so that one combination is reported as
 unobservable and kept at the believed value by a weak prior. Restricting the fit to the joints that
 moved since the last trusted reference (``suspect_joints``: a joint that did not step cannot have lost
-steps) usually removes it.
+steps) usually removes it. The tip's depth along the needle is the image's least reliable number;
+``CorrectionPolicy.tip_depth_weight`` (default 0) leaves it out of the fit, so joints are re-referenced from
+the needle's line and the depth still to go is taken from the observation as it is.
 
 :func:`plan_correction` then bounds the offsets (``max_correction_steps`` per joint per update, never
 outside the limits) into ``REREF_`` set-points and predicts the tip path along the corrected needle:
@@ -87,8 +89,20 @@ class CorrectionPolicy:
     #: Largest set-point change of any guide joint in one re-plan / re-orientation (steps); the rest
     #: follows on later updates.
     max_reorient_steps: int = 40
-    #: Prior 1-σ on each offset (steps): keeps unobservable combinations at the believed value.
+    #: Prior 1-σ on each guide joint's offset (steps): keeps unobservable combinations at the believed value.
     prior_sigma_steps: float = 200.0
+    #: Prior 1-σ on the insertion joint's offset (steps; the last joint). The image sees insertion only as
+    #: the tip's depth along the needle, its least reliable number (a tip seen in part or merged with a dark
+    #: structure is off by millimetres), while the insertion stepper only loses a few per cent of its steps
+    #: to skipping: a weak prior here lets one bad tip re-reference the insertion by many steps, and the
+    #: slices planned from it then lose the needle. 0: as weak as the guide joints.
+    insertion_prior_sigma_steps: float = 4.0
+    #: Weight of the tip's depth along the needle in the joint fit, relative to its lateral position (1: a
+    #: point like any other; 0: the fit sees the needle's line only). The depth is the image's least reliable
+    #: number, and with it in the fit a wrong depth moves whichever joints shift the needle along itself
+    #: (insertion, or a guide joint near the needle's direction) by many steps. At 0 the joints are
+    #: re-referenced from the line, and the depth the decision uses is still the observed one.
+    tip_depth_weight: float = 0.0
     #: Offsets smaller than this (steps, after rounding) are not re-referenced: below it they are image noise
     #: (a step is 0.25–0.5 mm or deg), and re-referencing noise each update is a random walk.
     reref_deadband_steps: int = 2
@@ -147,9 +161,17 @@ def _joint_indices(robot: SerialNeedleRobot, joints: ArrayLike | None) -> list[i
 
 def estimate_offsets(
     robot: SerialNeedleRobot, T_patient_robot: ArrayLike, q_believed_steps: ArrayLike, obs: NeedleObservation,
-    *, suspect_joints: ArrayLike | None = None, prior_sigma_steps: float = 200.0,
+    *, suspect_joints: ArrayLike | None = None, prior_sigma_steps: float | ArrayLike = 200.0,
+    tip_depth_weight: float = 1.0,
 ) -> OffsetEstimate:
-    """Least-squares joint offsets (steps) that move the FK needle onto the imaged one."""
+    """Least-squares joint offsets (steps) that move the FK needle onto the imaged one.
+
+    ``prior_sigma_steps``: the 1-σ of the zero-mean prior on each offset, one number for all joints or one
+    per joint (robot order). ``tip_depth_weight``: weight of the tip's offset along the imaged axis relative
+    to its lateral offset (see ``CorrectionPolicy.tip_depth_weight``); the reported residual is weighted the
+    same way."""
+    if not 0.0 <= tip_depth_weight <= 1.0:
+        raise ValueError(f"tip_depth_weight: must be in [0, 1], got {tip_depth_weight}")
     T_pr = check_transform(T_patient_robot, "T_patient_robot")
     T_rp = invert_transform(T_pr)
     qb = np.asarray(q_believed_steps, dtype=np.float64).reshape(-1)
@@ -163,16 +185,22 @@ def estimate_offsets(
     axis = transform_vectors(T_rp, obs.axis_patient)
     lever = max(float(np.linalg.norm(tip_o - entry)), 20.0)
     w = 1.0 / obs.sigma_mm
+    sig_all = np.broadcast_to(np.asarray(prior_sigma_steps, dtype=np.float64), (robot.n,))
+    if not np.all(sig_all > 0):
+        raise ValueError(f"prior_sigma_steps: must be > 0, got {np.asarray(prior_sigma_steps).tolist()}")
+    sig = sig_all[idx]
 
     def geom(x: FloatArray) -> FloatArray:
         q = qb.copy()
         q[idx] += x
         o, n, tip = robot.needle_pose(robot.from_steps(q))
         v = entry - o
-        return w * np.concatenate([tip - tip_o, v - (v @ n) * n, lever * (n - axis)])
+        dt = tip - tip_o
+        dt = dt - (1.0 - tip_depth_weight) * (dt @ axis) * axis
+        return w * np.concatenate([dt, v - (v @ n) * n, lever * (n - axis)])
 
     def resid(x: FloatArray) -> FloatArray:
-        return np.concatenate([geom(x), x / prior_sigma_steps])
+        return np.concatenate([geom(x), x / sig])
 
     res = least_squares(resid, np.zeros(len(idx)), method="trf", x_scale=1.0, xtol=1e-12, ftol=1e-12,
                         gtol=1e-12, max_nfev=200)
@@ -211,8 +239,11 @@ def plan_correction(
     if obs.confidence < pol.min_confidence:
         return CorrectionPlan("hold", f"confidence {obs.confidence:.2f} below {pol.min_confidence}", None, None,
                               False, float("nan"), float("nan"))
-    est = estimate_offsets(robot, T_patient_robot, qb, obs, suspect_joints=suspect_joints,
-                           prior_sigma_steps=pol.prior_sigma_steps)
+    sigma = np.full(robot.n, pol.prior_sigma_steps)
+    if pol.insertion_prior_sigma_steps > 0:
+        sigma[-1] = pol.insertion_prior_sigma_steps
+    est = estimate_offsets(robot, T_patient_robot, qb, obs, suspect_joints=suspect_joints, prior_sigma_steps=sigma,
+                           tip_depth_weight=pol.tip_depth_weight)
     if est.fit_residual_mm > pol.max_fit_residual_mm:
         return CorrectionPlan(
             "hold", f"the model cannot explain the observation (fit residual {est.fit_residual_mm:.2f} mm)", est,
@@ -231,9 +262,12 @@ def plan_correction(
     _, n_r, tip_r = robot.needle_pose(q_est)
     tip = transform_points(T_pr, tip_r)
     n = transform_vectors(T_pr, n_r)
+    # The tip's depth along the corrected needle is the observed one (the fit may not have used it).
+    tip = tip + float((obs.tip_patient - tip) @ n) * n
     v = tgt - tip
     ahead = float(v @ n)
-    miss = float(np.linalg.norm(v - ahead * n)) if ahead >= 0 else float(np.linalg.norm(v))
+    # Lateral miss, also for a tip already past the target (the caller pulls a needle back along its line).
+    miss = float(np.linalg.norm(v - ahead * n))
     depth = float(q_est[-1])
     if miss <= pol.tolerance_mm:
         why = f"predicted miss {miss:.2f} mm <= {pol.tolerance_mm} mm; {ahead:.1f} mm to go"

@@ -202,3 +202,30 @@ def test_offsets_under_the_deadband_are_not_re_referenced(controller: SimControl
             assert plan.reref_steps == q_real, lost
         else:  # one step of yaw is within an estimate's noise: the believed count stays
             assert plan.reref_steps is None, lost
+
+
+def test_a_wrong_tip_depth_re_references_nothing_and_still_sets_the_depth_to_go(
+    client: RobotClient, controller: SimController
+) -> None:
+    """The image's tip depth is its least reliable number (a mask that ran on into the lesion): the joints are
+    re-referenced from the needle's line, and the depth still to go is the observed one."""
+    client.set_state("MANUAL")
+    client.move_joints([10, -6, 4, 8, -4, 0])
+    settle(client)
+    client.insert(40.0)
+    settle(client)
+    tr = client.sim_truth()
+    assert tr.q_real == tr.q_believed
+    good = observe(tr)
+    d = good.axis_patient
+    wrong = NeedleObservation(good.entry_patient, good.tip_patient + 6.0 * d, d, good.timestamp_s, 0.95)
+    target = tr.tip_patient_mm + 20.0 * d
+    plan = plan_correction(ROBOT, tr.T_patient_robot, tr.q_believed, wrong, target)
+    assert plan.decision == "continue" and plan.reref_steps is None
+    assert np.max(np.abs(plan.estimate.offset_steps)) < 1.0  # type: ignore[union-attr]
+    assert plan.ahead_mm == pytest.approx(14.0, abs=0.3)  # the observed tip, 6 mm further in
+    # With the depth in the fit and a weak prior on every joint, the same observation re-references by many steps.
+    loose = CorrectionPolicy(tip_depth_weight=1.0, insertion_prior_sigma_steps=0.0)
+    plan2 = plan_correction(ROBOT, tr.T_patient_robot, tr.q_believed, wrong, target, policy=loose)
+    assert plan2.reref_steps is not None
+    assert np.max(np.abs(np.subtract(plan2.reref_steps, tr.q_believed))) >= 6
