@@ -332,7 +332,7 @@ def test_a_dark_structure_in_line_with_the_tip_does_not_move_the_tip_when_an_odo
         return NeedlePrior(p.entry_patient, p.direction_patient, world.depth, inserted_mm=ins if odometer else None)
 
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    for _ in range(2):  # the second image tip confirms the first
+    for _ in range(3):  # three agreeing image tips make the reference
         ev = _track_to_estimate(trk, world)
         assert ev.estimate.tip_source == "image" and _tip_error(ev, world) < 1.0
     # Insert 5 mm into a dark lesion just beyond the new tip: the mask runs on through it.
@@ -345,6 +345,11 @@ def test_a_dark_structure_in_line_with_the_tip_does_not_move_the_tip_when_an_odo
     if odometer:
         assert ev.estimate.tip_source == "kinematics"
         assert abs(over) < 1.0 and ev.estimate.confidence < 0.9
+        # The structure stays in line estimate after estimate: a consistent overshoot is still not believed.
+        for _ in range(4):
+            ev = _track_to_estimate(trk, world)
+            assert ev.estimate.tip_source == "kinematics"
+            assert abs(float((ev.estimate.tip_patient - world.tip) @ world.direction)) < 1.0
     else:  # nothing independent of the joint counts to compare with: the image is taken as it is
         assert ev.estimate.tip_source == "image" and over > 5.0
 
@@ -375,7 +380,7 @@ def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_
                            inserted_mm=ins)
 
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    for _ in range(2):
+    for _ in range(3):
         assert _track_to_estimate(trk, world).estimate.tip_source == "image"
     # 10 mm commanded, but the needle did not move (say the insertion rack lost its grip): the image keeps
     # showing the old tip, 10 mm short of the odometer's prediction.
@@ -398,3 +403,55 @@ def test_a_full_update_reports_the_acquisition_time_its_frames_span() -> None:
     _track_to_estimate(trk, world)
     refined = _track_to_estimate(trk, world)
     assert refined.path == "refined_only" and refined.cycle_s == 0.0
+
+
+def test_a_refined_frame_in_flight_when_a_full_update_starts_does_not_complete_it() -> None:
+    """The round-robin scanner delivers a refined frame planned before the full update's cross-sections: it
+    gives an interim refined-only estimate and the full update waits for a refined slice planned from them."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 35.0, seed=6)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=1), tip_offset=ZERO,
+                            prior=_fk_prior(world))
+    first = _track_to_estimate(trk, world)
+    assert first.path == "full" and trk.path == "full"
+    world.depth += 1.0  # the needle advanced: the old plane still contains it, the tip moved
+    p = _fk_prior(world)
+    trk.update_prior(NeedlePrior(p.entry_patient, p.direction_patient, world.depth))
+    refined_group = trk.config.refined_group
+    img, T, t = world.acquire(Acquisition(refined_group, first.plane, "refined"))
+    interim = trk.on_frame(refined_group, img, T, t)
+    assert isinstance(interim, EstimateEvent) and interim.interim
+    assert interim.path == "refined_only" and interim.next_path == "full"
+    assert _tip_error(interim, world) < 1.5
+    # Nothing of the full update was consumed: both cross-sections and the refined slice are still to come.
+    assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+    assert trk.estimate is first.estimate
+    full = _track_to_estimate(trk, world)
+    assert full.path == "full" and not full.interim
+    assert full.cycle_s == pytest.approx(2 * 0.289, abs=1e-6)
+    assert _tip_error(full, world) < 1.0
+
+
+def test_the_tip_reference_holds_across_a_re_orientation() -> None:
+    """After a retraction and re-orientation the first image tips can already run into the lesion: the
+    reference (image tip against the FK tip) carries over the guide move."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=8)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    ins = 40.0
+
+    def prior() -> NeedlePrior:
+        p = _fk_prior(world, 1.0, 1.0)
+        return NeedlePrior(p.entry_patient, p.direction_patient, world.depth, inserted_mm=ins)
+
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    for _ in range(3):
+        assert _track_to_estimate(trk, world).estimate.tip_source == "image"
+    # Retract 10 mm, turn the guide by 6°, insert 15 mm: the new tip sits just short of a dark lesion.
+    ins += 5.0
+    w = unit(np.cross(world.direction, [0.0, 0.0, 1.0]))
+    world.direction = unit(world.direction + np.tan(np.radians(6.0)) * w)
+    world.depth += 5.0
+    world.blobs = ((world.tip + 3.0 * world.direction, 3.5),)
+    trk.update_prior(prior(), guide_moved=True)
+    ev = _track_to_estimate(trk, world)
+    assert ev.estimate.tip_source == "kinematics"
+    assert abs(float((ev.estimate.tip_patient - world.tip) @ world.direction)) < 1.0

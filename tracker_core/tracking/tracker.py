@@ -42,9 +42,10 @@ from .roi_gate import DetectionLike, gate_cross_section, gate_refined
 from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner
 
 Purpose = Literal["entry", "tip", "refined", "search"]
-#: How an estimate's tip relates to the odometer prediction ("image": no usable reference, or believed again;
-#: "agrees"; "limited": replaced by the prediction) and how far beyond it the image tip lay (mm).
-TipVerdict = tuple[Literal["image", "agrees", "limited"], float]
+#: How an estimate's tip relates to the odometer prediction ("image": no usable reference yet; "agrees";
+#: "limited": replaced by the prediction; "believed": short of it again and again, so taken, and the reference
+#: restarted from it) and how far beyond it the image tip lay (mm).
+TipVerdict = tuple[Literal["image", "agrees", "limited", "believed"], float]
 UpdatePath = Literal["full", "refined_only", "search"]
 
 
@@ -116,6 +117,9 @@ class TrackerConfig:
     tip_undershoot_fraction: float = 0.2
     kinematic_tip_confidence: float = 0.8
     max_kinematic_tips: int = 3
+    tip_reference_count: int = 3
+    tip_reference_window: int = 5
+    tip_reference_agreement_mm: float = 1.5
     min_confidence: float = 0.3
     """An estimate below this confidence is reported as a miss (with the estimate as ``partial``)."""
     plane_match_mm: float = 0.5
@@ -158,9 +162,10 @@ class EstimateEvent:
     acquired_at: float
     cycle_s: float = 0.0
     """Acquisition time from the first frame of this update's cycle to the frame that completed it (s): for a
-    full update, entry cross-section → refined slice; 0 for a single-frame update (also a "full" one that a
-    refined frame completed before fresh cross-sections arrived: the round-robin scanner's refined group can
-    come round first, and that frame is used with the axis already known)."""
+    full update, entry cross-section → refined slice planned from them; 0 for a single-frame update."""
+    interim: bool = False
+    """A refined-only estimate from a frame that arrived during a full update before that update's
+    cross-sections had re-planned its plane (the full update is still pending; ``path`` is "refined_only")."""
     kind: Literal["estimate"] = "estimate"
 
 
@@ -219,8 +224,8 @@ class ThreeSliceTracker:
         self._search_results: list[tuple[NeedleEstimate, SlicePose, TipVerdict]] = []
         self._updates_since_full = 0
         self._misses = 0
-        self._tip_anchor: tuple[FloatArray, FloatArray, float] | None = None
-        self._anchor_confirmed = False
+        #: Accepted image tips as (depth beyond the FK tip along the needle (mm), odometer reading), newest last.
+        self._tip_refs: list[tuple[float, float]] = []
         self._rejected_tips: list[float] = []
         self._start_cycle("full")
         if prior is not None:
@@ -260,7 +265,6 @@ class ThreeSliceTracker:
         ref = self._prior_at_reset
         self._prior = prior
         if guide_moved:
-            self._tip_anchor = None
             self._rejected_tips = []
         if ref is None:
             self._prior_at_reset = prior
@@ -273,7 +277,6 @@ class ThreeSliceTracker:
             self._axis = None
             self._estimate = None
             self._estimate_at = -np.inf
-            self._tip_anchor = None
             self._rejected_tips = []
             self._start_cycle("full")
 
@@ -452,35 +455,51 @@ class ThreeSliceTracker:
         """The estimate, with its tip put at the predicted depth if the mask's tip is implausibly far from it
         (see ``TrackerConfig.tip_overshoot_mm``), and the verdict :meth:`_accept` books if the estimate is used.
 
-        The prediction is the last accepted image tip, advanced by the insertion commanded since (the prior's
-        odometer, ``NeedlePrior.inserted_mm``), trusted once a second image tip has agreed with it; without an
-        odometer there is no prediction independent of re-referenced joint counts and nothing is limited. A
-        tip beyond it by more than ``tip_overshoot_mm`` is a dark structure in line with the needle; one short
-        of it by more than ``tip_undershoot_mm`` plus ``tip_undershoot_fraction`` of the insertion since is a
-        needle seen only in part (skipping loses far less insertion than that). After ``max_kinematic_tips``
-        limited estimates in a row whose own tips agree within ``tip_overshoot_mm`` (a persistent, consistent
-        measurement: more likely a needle the prediction lost than a fault), the image is believed again.
-        Pure: nothing changes until the estimate is accepted (a search plane's or a partial view's does not)."""
-        pr, anchor = self._prior, self._tip_anchor
+        The prediction is the prior's FK tip moved along the needle by how far beyond it the latest
+        ``tip_reference_window`` accepted image tips lay, once ``tip_reference_count`` of them agree within
+        ``tip_reference_agreement_mm`` (one or two tips after a re-orientation can both be bad). While only the
+        insertion moves, the FK tip advances by exactly the insertion commanded (the odometer), and a guide
+        move carries the needle's insertion with it, so the reference holds across re-orientations; it is only
+        trusted with an odometer (``NeedlePrior.inserted_mm``: the caller does not re-reference the insertion
+        from image tips), else nothing is limited. A tip beyond it by more than ``tip_overshoot_mm`` is a
+        dark structure in line with the needle — the lesion it is entering — and is always limited: stepper
+        skipping only loses insertion, so the needle cannot be there, and such a structure stays in line
+        estimate after estimate. A tip short of it by more than ``tip_undershoot_mm`` plus
+        ``tip_undershoot_fraction`` of the insertion since is a needle seen only in part; after
+        ``max_kinematic_tips`` limited estimates in a row whose own tips agree within ``tip_overshoot_mm`` (a
+        persistent, consistent measurement: more likely a needle that did not advance than a fault), the image
+        is believed again and the reference restarts. Pure: nothing changes until the estimate is accepted."""
+        pr = self._prior
         c = self.config
-        if pr is None or pr.inserted_mm is None or c.tip_overshoot_mm <= 0 or anchor is None:
+        if pr is None or pr.inserted_mm is None or c.tip_overshoot_mm <= 0:
             return est, ("image", 0.0)
-        tip0, axis0, ins0 = anchor
+        refs = self._tip_refs[-c.tip_reference_window:]
+        if len(refs) < c.tip_reference_count:
+            return est, ("image", 0.0)
+        offsets = np.array([r[0] for r in refs])
+        med = float(np.median(offsets))
+        agreeing = offsets[np.abs(offsets - med) <= c.tip_reference_agreement_mm]
+        if len(agreeing) < c.tip_reference_count:
+            return est, ("image", 0.0)  # no consistent reference yet: each new image tip may make one
         a = est.axis_patient
-        moved = float(pr.inserted_mm - ins0)
-        pred_tip = tip0 + moved * axis0
-        beyond = float((est.tip_patient - pred_tip) @ a)
+        fk_tip = self._fk_tip(pr)
+        beyond = float((est.tip_patient - fk_tip) @ a) - float(np.median(agreeing))
+        moved = float(pr.inserted_mm - refs[-1][1])
         short_limit = c.tip_undershoot_mm + c.tip_undershoot_fraction * abs(moved)
         if -short_limit <= beyond <= c.tip_overshoot_mm:
             return est, ("agrees", beyond)
-        if not self._anchor_confirmed:
-            return est, ("image", beyond)  # one image tip is no reference: the newer one replaces it
-        recent = [*self._rejected_tips, beyond][-c.max_kinematic_tips:]
-        if len(recent) >= c.max_kinematic_tips and max(recent) - min(recent) <= c.tip_overshoot_mm:
-            return est, ("image", beyond)
-        depth = max(float((pred_tip - est.entry_patient) @ a), 0.0)
+        if beyond < 0:
+            recent = [*self._rejected_tips, beyond][-c.max_kinematic_tips:]
+            if len(recent) >= c.max_kinematic_tips and max(recent) - min(recent) <= c.tip_overshoot_mm:
+                return est, ("believed", beyond)
+        depth = max(float((est.tip_patient - est.entry_patient) @ a) - beyond, 0.0)
         return replace(est, tip_patient=est.entry_patient + depth * a, tip_source="kinematics",
                        confidence=float(est.confidence * c.kinematic_tip_confidence)), ("limited", beyond)
+
+    @staticmethod
+    def _fk_tip(pr: NeedlePrior) -> FloatArray:
+        out: FloatArray = pr.entry_patient + pr.depth_mm * pr.direction_patient
+        return out
 
     def _book_tip(self, est: NeedleEstimate, verdict: TipVerdict) -> None:
         """Update the odometer reference with an accepted estimate's tip verdict (see :meth:`_limit_tip`)."""
@@ -489,11 +508,13 @@ class ThreeSliceTracker:
             self._rejected_tips.append(beyond)
             return
         self._rejected_tips = []
-        # The prediction is trusted once two image tips agree through it (the first could be the bad one).
-        self._anchor_confirmed = kind == "agrees"
+        if kind == "believed":
+            self._tip_refs = []  # the reference was wrong (the needle did not advance): start a new one
         pr = self._prior
         if pr is not None and pr.inserted_mm is not None:
-            self._tip_anchor = (est.tip_patient.copy(), est.axis_patient.copy(), float(pr.inserted_mm))
+            off = float((est.tip_patient - self._fk_tip(pr)) @ est.axis_patient)
+            self._tip_refs.append((off, float(pr.inserted_mm)))
+            del self._tip_refs[:-max(1, self.config.tip_reference_window)]
 
     def _is_whole(self, est: NeedleEstimate) -> tuple[bool, str]:
         c = self.config
@@ -509,9 +530,49 @@ class ThreeSliceTracker:
         return False, (f"needle seen over {est.length_mm:.1f} mm of the {expected:.1f} mm predicted "
                        f"(< {c.whole_fraction:.0%})")
 
+    def _fresh_for_full(self, T: FloatArray, t: float) -> bool:
+        """Whether a refined frame can complete the current full update: acquired after both of this cycle's
+        cross-sections, in the plane planned from the axis they gave (a frame in flight still shows the plane
+        planned before them: the round-robin scanner's next group starts before the last frame is read)."""
+        if ("entry", 0) in self._pending or ("tip", 0) in self._pending:
+            return False
+        e, tp = self._cross.get("entry"), self._cross.get("tip")
+        if e is None or tp is None or t <= max(e.acquired_at, tp.acquired_at):
+            return False
+        try:
+            planned = self.planner.plan_refined(self.predicted_needle())
+        except PlanningError:
+            return False
+        n, p = _plane_of(T)
+        c = self.config
+        return (abs(float(n @ planned.normal)) >= np.cos(np.radians(c.plane_match_deg))
+                and abs(float((p - planned.position) @ planned.normal)) <= c.plane_match_mm)
+
+    def _on_interim(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
+        """A refined frame that arrived during a full update before it could complete it: a refined-only
+        estimate from the axis known so far, reported for control but changing nothing here (the full update
+        goes on; its tip reference and movement baseline stay those of accepted full or refined updates)."""
+        est, why = self._locate(img, T)
+        if est is None:
+            return self._miss("refined", why, t)
+        if est.confidence < self.config.min_confidence:
+            return self._miss("refined", f"confidence {est.confidence:.2f} < {self.config.min_confidence}", t,
+                              partial=est)
+        est, _ = self._limit_tip(est)
+        whole, why = self._is_whole(est)
+        if not whole:
+            return self._miss("refined", f"{why} (frame from before the full update's cross-sections)", t,
+                              partial=est)
+        prev = self._estimate
+        mv = analyse_movement(prev, est, self.config.movement) if prev is not None else None
+        return EstimateEvent(est, mv, "refined_only", "full", _pose_from_T(T, img.shape[:2]), t, cycle_s=0.0,
+                             interim=True)
+
     def _on_refined(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
-        self._done("refined", t=t)
         path = self._path
+        if path == "full" and not self._fresh_for_full(T, t):
+            return self._on_interim(img, T, t)
+        self._done("refined", t=t)
         est, why = self._locate(img, T)
         if est is None:
             self._start_cycle("full")
