@@ -2,8 +2,10 @@
 
 For each lesion kind (the paper's 23×14×7 mm box and a 5 mm sphere) and each seed, the same randomised
 scenario (lesion position, skip probability, a pressure drop during the alignment) runs twice on a fresh
-simulated suite: once open loop, once with the three-slice tracker and correction loop. A hit is the
-simulator's REAL needle tip inside the lesion at the end.
+simulated suite: once open loop, once with the three-slice tracker and correction loop. A hit is a
+procedure that ended "reached" with the simulator's REAL needle tip inside the lesion; a "reached" with the
+tip outside is a false success (counted apart: the worst outcome), and a procedure that ended safely
+(aborted) is a miss wherever the tip happened to be.
 Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``.
 """
 
@@ -25,20 +27,26 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     summary: dict[str, Any] = {}
     for kind in kinds:
         hits = {True: 0, False: 0}
+        false_claims = {True: 0, False: 0}
         for i in tqdm(range(n), desc=f"hit-rate {kind}"):
             seed = args.seed * 100_000 + i
             for closed in (False, True):
                 sc = randomised_scenario(seed, lesion_kind=kind, closed_loop=closed)
                 rep = run_trial(sc).report
-                hit = bool(rep.get("truth_tip_in_lesion"))
+                inside = bool(rep.get("truth_tip_in_lesion"))
+                hit = bool(rep["reached_target"]) and inside
                 hits[closed] += hit
+                false_claims[closed] += bool(rep["reached_target"]) and not inside
                 trials.append({"lesion": kind, "seed": seed, "closed_loop": closed, "hit": hit,
+                               "truth_tip_in_lesion": inside,
                                "outcome": rep["outcome"], "truth_tip_to_target_mm": rep.get("truth_tip_to_target_mm"),
                                "final_tip_error_mm": rep.get("final_tip_error_mm"),
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
                                "n_retractions": rep["n_retractions"], "procedure_time_s": rep["procedure_time_s"]})
         summary[f"{kind}_closed_loop_hit_rate"] = hits[True] / n
         summary[f"{kind}_open_loop_hit_rate"] = hits[False] / n
+        summary[f"{kind}_closed_loop_false_success_rate"] = false_claims[True] / n
+        summary[f"{kind}_open_loop_false_success_rate"] = false_claims[False] / n
     first = kinds[0]
     summary["closed_loop_hit_rate"] = summary[f"{first}_closed_loop_hit_rate"]
     summary["open_loop_hit_rate"] = summary[f"{first}_open_loop_hit_rate"]

@@ -122,7 +122,18 @@ class ProcedureConfig:
     """Joint counts are re-referenced only from an observation averaged over at least this many estimates:
     one estimate's axis error (1–3° on a shallow needle) is several steps of yaw or pitch."""
     min_estimates_to_reach: int = 3
-    """The target is declared reached only on at least this many estimates (the needle held still)."""
+    """The last step and the "reached" decision rest on at least this many image tips (not tips the tracker
+    put at the odometer's prediction) of the needle held still since its last motion, agreeing within
+    ``reach_agreement_mm`` of their median: older estimates advanced by the odometer steer the approach, but
+    one wrong reference would carry into every one of them."""
+    reach_agreement_mm: float = 1.0
+    final_approach_margin_mm: float = 2.0
+    """Within ``insert_step_mm`` plus this of the target, every step waits for the confirmed tip above."""
+    max_final_looks: int = 15
+    """Estimates at one still position without a confirmed tip before the procedure ends safely."""
+    max_pullbacks: int = 3
+    """A needle confirmed beyond the target by more than ``depth_tolerance_mm`` is pulled back along its line
+    by the overshoot (no re-orientation); this many times, then ABORTED."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
@@ -157,6 +168,10 @@ class BiopsyProcedure:
         self.tracker: ThreeSliceTracker | None = None
         self._assigned: dict[int, list[tuple[SlicePose, int]]] = {}
         self._window: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
+        #: Image tips (patient mm) of the needle since it last moved: what the final approach acts on.
+        self._still_tips: list[FloatArray] = []
+        self._final_looks = 0
+        self.n_pullbacks = 0
         #: Sum of the insertions this console commanded (mm): advances each windowed tip to "now".
         self._inserted_mm = 0.0
         self._reoriented_at_mm: float | None = None
@@ -486,6 +501,8 @@ class BiopsyProcedure:
         self._window.append((np.asarray(est.entry_patient), np.asarray(est.tip_patient),
                              np.asarray(est.axis_patient), float(est.confidence), self._inserted_mm))
         del self._window[:-max(1, c.smoothing_window)]
+        if est.tip_source == "image":
+            self._still_tips.append(np.asarray(est.tip_patient))
         entry, tip_s, axis, conf = self._smoothed()
         obs = NeedleObservation(entry, tip_s, axis,
                                 timestamp_s=frame.acquisition_time.timestamp() - c.scanner_clock_offset_s,
@@ -525,6 +542,23 @@ class BiopsyProcedure:
         tip_on_line = entry + float(np.median(depths)) * axis
         return entry, tip_on_line, axis, self._window[-1][3]
 
+    def _confirmed_ahead(self, plan: CorrectionPlan) -> float | None:
+        """Insertion still to go (mm, negative: beyond the target) from the image tips of the needle held still
+        since its last motion, on the averaged needle axis: the median of the latest five, if at least
+        ``min_estimates_to_reach`` of them lie within ``reach_agreement_mm`` of it; else None (image again)."""
+        c = self.config
+        assert self.target_patient is not None
+        tips = self._still_tips[-5:]
+        if len(tips) < c.min_estimates_to_reach or not self._window:
+            return None
+        _, _, axis, _ = self._smoothed()
+        aheads = np.array([float((self.target_patient - t) @ axis) for t in tips])
+        med = float(np.median(aheads))
+        close = aheads[np.abs(aheads - med) <= c.reach_agreement_mm]
+        if len(close) < c.min_estimates_to_reach:
+            return None
+        return float(np.median(close))
+
     def _act(self, ctx: WorkerContext, plan: CorrectionPlan) -> None:
         links = self.links
         assert links is not None
@@ -546,13 +580,29 @@ class BiopsyProcedure:
             self.n_corrections += 1
         if plan.decision == "continue":
             ahead = float(plan.ahead_mm)
-            if ahead <= min(c.depth_tolerance_mm, c.target_tolerance_mm):
-                if len(self._window) < c.min_estimates_to_reach:
-                    return  # hold still and image again: "reached" rests on several estimates, not one
-                self._reached(ctx, f"tip at the target (lateral miss {plan.miss_mm:.2f} mm <= "
-                                   f"{c.target_tolerance_mm} mm, {ahead:.2f} mm to go)")
+            if ahead > c.insert_step_mm + c.final_approach_margin_mm:
+                self._move_needle(ctx, c.insert_step_mm)
                 return
-            self._move_needle(ctx, min(c.insert_step_mm, ahead))
+            confirmed = self._confirmed_ahead(plan)
+            if confirmed is None:
+                self._final_looks += 1
+                if self._final_looks > c.max_final_looks:
+                    self._end_safely(ctx, "tracker", f"tip depth near the target not confirmed by "
+                                                     f"{c.min_estimates_to_reach} agreeing image tips in "
+                                                     f"{self._final_looks - 1} estimates of the needle held still")
+                return  # hold still and image again
+            if abs(confirmed) <= c.depth_tolerance_mm:
+                self._reached(ctx, f"tip at the target (lateral miss {plan.miss_mm:.2f} mm <= "
+                                   f"{c.target_tolerance_mm} mm, {confirmed:+.2f} mm to go on "
+                                   f"{len(self._still_tips)} still image tips)")
+                return
+            if confirmed < 0:
+                self.n_pullbacks += 1
+                if self.n_pullbacks > c.max_pullbacks:
+                    self._end_safely(ctx, "tracker", f"tip still {-confirmed:.1f} mm beyond the target after "
+                                                     f"{c.max_pullbacks} pull-backs")
+                    return
+            self._move_needle(ctx, min(c.insert_step_mm, confirmed))  # negative: pull back the overshoot
             return
         # replan / retract: bounded re-orientation (and retraction) from the planner.
         if plan.decision == "retract" and len(self._window) < c.min_estimates_to_retract:
@@ -679,6 +729,8 @@ class BiopsyProcedure:
         return float((skin - tip) @ d)
 
     def _after_motion(self, guide_moved: bool = False) -> None:
+        self._still_tips.clear()
+        self._final_looks = 0
         if self.tracker is not None:
             self.tracker.update_prior(self._prior(), guide_moved=guide_moved)
             if self.links is not None:
@@ -787,6 +839,7 @@ class BiopsyProcedure:
         le = self.last_estimate
         return {
             "n_updates": self.n_updates, "n_corrections": self.n_corrections, "n_retractions": self.n_retractions,
+            "n_pullbacks": self.n_pullbacks,
             "n_frames_skipped": self.n_frames_skipped,
             "final_tip_patient_mm": None if le is None else le.tip_patient,
             "target_patient_mm": None if self.target_patient is None else self.target_patient.tolist(),
