@@ -71,14 +71,16 @@ def randomised_scenario(seed: int, *, lesion_kind: str, closed_loop: bool, fast:
     joints = rng.choice(["yaw", "pitch", "lateral_x", "height_y", "craniocaudal_z"], size=3, replace=False)
     skips = tuple(FaultSpec(kind="skip", after_state="planned",
                             params={"joint": str(j), "steps": int(4 * rng.integers(1, 4))}) for j in joints)
-    # The operator's tolerance for the lateral miss: half the lesion's smallest extent, less 0.5 mm (the
-    # box's 7 mm → 3.0 mm, the 5 mm sphere → 2.0 mm).
+    # The operator's tolerance for the lateral miss: half the lesion's smallest extent, less 1 mm for the
+    # error of the tip estimate itself (1.2 mm mean, docs/benchmarks.md: tip-accuracy): the box's 7 mm →
+    # 2.5 mm, the 5 mm sphere → 1.5 mm.
     smallest = 5.0 if lesion_kind == "sphere" else 7.0
-    return Scenario(seed=int(seed), lesion=lesion, target_tolerance_mm=smallest / 2 - 0.5,
+    return Scenario(seed=int(seed), lesion=lesion, target_tolerance_mm=smallest / 2 - 1.0,
                     skip_prob=float(rng.uniform(0.005, 0.02)) if skip_prob is None else skip_prob,
                     step_rate_loaded_hz=200.0 if fast else None, step_rate_unloaded_hz=400.0 if fast else None,
                     slice_period_s=0.289, volume_duration_s=1.0,
-                    closed_loop=closed_loop, faults=skips, max_time_s=240.0,
+                    # At the real 8 Hz step rates a procedure takes minutes (the paper's: 13.5 ± 2.5 min).
+                    closed_loop=closed_loop, faults=skips, max_time_s=240.0 if fast else 1800.0,
                     source=f"randomised(seed={seed}, lesion={lesion_kind}, closed_loop={closed_loop})")
 
 

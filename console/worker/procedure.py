@@ -122,10 +122,11 @@ class ProcedureConfig:
     """Joint counts are re-referenced only from an observation averaged over at least this many estimates:
     one estimate's axis error (1–3° on a shallow needle) is several steps of yaw or pitch."""
     min_estimates_to_reach: int = 3
-    """The last step and the "reached" decision rest on at least this many image tips (not tips the tracker
-    put at the odometer's prediction) of the needle held still since its last motion, agreeing within
-    ``reach_agreement_mm`` of their median: older estimates advanced by the odometer steer the approach, but
-    one wrong reference would carry into every one of them."""
+    """The last step and the "reached" decision rest on at least this many estimates of the needle held still
+    since its last motion, agreeing within ``reach_agreement_mm`` of their median: older estimates advanced
+    by the odometer steer the approach, but those taken before the last step say nothing new about it. (A tip
+    the tracker put at its odometer prediction because the mask ran on into the lesion counts: near the
+    lesion that prediction is the better depth; see TrackerConfig.tip_overshoot_mm.)"""
     reach_agreement_mm: float = 1.0
     final_approach_margin_mm: float = 2.0
     """Within ``insert_step_mm`` plus this of the target, every step waits for the confirmed tip above."""
@@ -168,7 +169,7 @@ class BiopsyProcedure:
         self.tracker: ThreeSliceTracker | None = None
         self._assigned: dict[int, list[tuple[SlicePose, int]]] = {}
         self._window: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
-        #: Image tips (patient mm) of the needle since it last moved: what the final approach acts on.
+        #: Tips (patient mm) of the needle since it last moved: what the final approach acts on.
         self._still_tips: list[FloatArray] = []
         self._final_looks = 0
         self.n_pullbacks = 0
@@ -501,8 +502,7 @@ class BiopsyProcedure:
         self._window.append((np.asarray(est.entry_patient), np.asarray(est.tip_patient),
                              np.asarray(est.axis_patient), float(est.confidence), self._inserted_mm))
         del self._window[:-max(1, c.smoothing_window)]
-        if est.tip_source == "image":
-            self._still_tips.append(np.asarray(est.tip_patient))
+        self._still_tips.append(np.asarray(est.tip_patient))
         entry, tip_s, axis, conf = self._smoothed()
         obs = NeedleObservation(entry, tip_s, axis,
                                 timestamp_s=frame.acquisition_time.timestamp() - c.scanner_clock_offset_s,
@@ -517,7 +517,7 @@ class BiopsyProcedure:
         # Estimates of a needle that has not moved share most of their error (the same geometry, artifact
         # and planes), so averaging them does not shrink it by √n.
         sigma = sigma_one
-        policy = replace(c.correction, tolerance_mm=c.correction.tolerance_mm + ahead * float(np.tan(sigma)))
+        policy = replace(c.correction, tolerance_mm=c.target_tolerance_mm + ahead * float(np.tan(sigma)))
         plan = plan_correction(self.robot_model, self.T_patient_robot, js.q, obs, self.target_patient,
                                policy=policy, now_s=time.time())
         self._act(ctx, plan)
@@ -542,22 +542,26 @@ class BiopsyProcedure:
         tip_on_line = entry + float(np.median(depths)) * axis
         return entry, tip_on_line, axis, self._window[-1][3]
 
-    def _confirmed_ahead(self, plan: CorrectionPlan) -> float | None:
-        """Insertion still to go (mm, negative: beyond the target) from the image tips of the needle held still
-        since its last motion, on the averaged needle axis: the median of the latest five, if at least
-        ``min_estimates_to_reach`` of them lie within ``reach_agreement_mm`` of it; else None (image again)."""
+    def _confirmed_tip(self) -> tuple[float, float] | None:
+        """(insertion still to go (mm, negative: beyond the target), lateral miss (mm)) of the tip, from the image
+        tips of the needle held still since its last motion, on the averaged needle axis: the median of the
+        latest five, if at least ``min_estimates_to_reach`` of them lie within ``reach_agreement_mm`` of it in
+        depth; else None (image again). The lateral miss is that of the median tip itself, not of the line
+        averaged since the guide last moved (a biopsy samples where the tip is)."""
         c = self.config
         assert self.target_patient is not None
         tips = self._still_tips[-5:]
         if len(tips) < c.min_estimates_to_reach or not self._window:
             return None
         _, _, axis, _ = self._smoothed()
-        aheads = np.array([float((self.target_patient - t) @ axis) for t in tips])
+        v = np.array([self.target_patient - t for t in tips])
+        aheads = v @ axis
         med = float(np.median(aheads))
-        close = aheads[np.abs(aheads - med) <= c.reach_agreement_mm]
-        if len(close) < c.min_estimates_to_reach:
+        ok = np.abs(aheads - med) <= c.reach_agreement_mm
+        if int(np.count_nonzero(ok)) < c.min_estimates_to_reach:
             return None
-        return float(np.median(close))
+        lateral = v[ok] - np.outer(aheads[ok], axis)
+        return float(np.median(aheads[ok])), float(np.linalg.norm(np.median(lateral, axis=0)))
 
     def _act(self, ctx: WorkerContext, plan: CorrectionPlan) -> None:
         links = self.links
@@ -583,18 +587,25 @@ class BiopsyProcedure:
             if ahead > c.insert_step_mm + c.final_approach_margin_mm:
                 self._move_needle(ctx, c.insert_step_mm)
                 return
-            confirmed = self._confirmed_ahead(plan)
-            if confirmed is None:
+            tip = self._confirmed_tip()
+            if tip is None or tip[1] > c.target_tolerance_mm:
                 self._final_looks += 1
                 if self._final_looks > c.max_final_looks:
-                    self._end_safely(ctx, "tracker", f"tip depth near the target not confirmed by "
-                                                     f"{c.min_estimates_to_reach} agreeing image tips in "
-                                                     f"{self._final_looks - 1} estimates of the needle held still")
+                    why = (f"not confirmed by {c.min_estimates_to_reach} agreeing estimates" if tip is None else
+                           f"{tip[1]:.1f} mm beside the target while the averaged line passes {plan.miss_mm:.1f} mm")
+                    self._end_safely(ctx, "tracker", f"tip near the target {why} in {self._final_looks - 1} "
+                                                     "estimates of the needle held still")
+                    return
+                if tip is not None:
+                    # The still needle's tips miss where the line averaged since the guide moved does not: decide
+                    # on the still needle alone (the next plan retracts and re-orients if it misses).
+                    del self._window[:-min(len(self._window), len(self._still_tips))]
                 return  # hold still and image again
+            confirmed, lateral = tip
             if abs(confirmed) <= c.depth_tolerance_mm:
-                self._reached(ctx, f"tip at the target (lateral miss {plan.miss_mm:.2f} mm <= "
+                self._reached(ctx, f"tip at the target (lateral miss {lateral:.2f} mm <= "
                                    f"{c.target_tolerance_mm} mm, {confirmed:+.2f} mm to go on "
-                                   f"{len(self._still_tips)} still image tips)")
+                                   f"{len(self._still_tips)} estimates of the needle held still)")
                 return
             if confirmed < 0:
                 self.n_pullbacks += 1

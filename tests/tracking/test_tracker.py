@@ -244,6 +244,24 @@ def test_reoriented_prior_restarts_from_the_prior() -> None:
     assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
 
 
+def test_any_guide_move_restarts_from_the_prior() -> None:
+    """A 1° re-orientation is below the reset thresholds, but the caller says the guide moved: the old axis
+    would put the refined plane off a deep needle's tip, so the orientation is measured again."""
+    world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=6)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
+                            prior=_fk_prior(world))
+    for _ in range(3):
+        _step(trk, world)
+    assert trk.estimate is not None and trk.path == "refined_only"
+    p = trk.prior
+    assert p is not None
+    turned = NeedlePrior(p.entry_patient, unit(p.direction_patient + np.array([0.0, 0.0175, 0.0])), p.depth_mm)
+    trk.update_prior(turned)
+    assert trk.estimate is not None and trk.path == "refined_only"  # not said: under the thresholds, kept
+    trk.update_prior(turned, guide_moved=True)
+    assert trk.estimate is None and trk.axis is None and trk.path == "full"
+
+
 def test_pipelined_acquisition_with_plans_one_frame_stale_still_tracks_an_insertion() -> None:
     """The caller plans slice k+1 before slice k is processed (it is being acquired meanwhile)."""
     world = World([-20.0, -10.0, 30.0], [0.7, 0.3, -0.6], 20.0, seed=7)

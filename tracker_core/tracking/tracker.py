@@ -107,12 +107,14 @@ class TrackerConfig:
     tip_section_slack_mm: float = 3.0
     """The refined view is incomplete if the tip cross-section saw the needle more than this beyond the
     refined slice's tip."""
-    tip_overshoot_mm: float = 3.0
-    """A refined mask whose tip lies more than this beyond the predicted tip (the last image tip advanced by
-    the insertion commanded since) is running into a dark structure in line with the needle (the lesion it
-    is entering, a duct): stepper skipping only ever loses insertion, so the needle cannot be there. The
-    estimate keeps the image's line and takes the predicted depth (``tip_source="kinematics"``, confidence
-    scaled by ``kinematic_tip_confidence``); see ``_limit_tip``, which also limits tips far short of it."""
+    tip_overshoot_mm: float = 1.5
+    """A refined mask whose tip lies more than this beyond the predicted tip (the FK tip moved by the
+    reference image tips' offset from it; the FK tip advances with the insertion commanded) is running into a
+    dark structure in line with the needle (the lesion it is entering, a duct): stepper skipping only ever
+    loses insertion, so the needle cannot be there. The estimate keeps the image's line and takes the
+    predicted depth (``tip_source="kinematics"``, confidence scaled by ``kinematic_tip_confidence``); see
+    ``_limit_tip``, which also limits tips far short of it. 1.5 mm: closed-loop traces showed masks running
+    1.5–6 mm into a 5 mm sphere lesion while the prediction was right to about 0.5 mm."""
     tip_undershoot_mm: float = 3.0
     tip_undershoot_fraction: float = 0.2
     kinematic_tip_confidence: float = 0.8
@@ -253,12 +255,14 @@ class ThreeSliceTracker:
     def update_prior(self, prior: NeedlePrior, *, guide_moved: bool = False) -> None:
         """Tell the tracker where the robot's FK puts the needle now (after every robot move).
 
-        ``guide_moved``: joints other than the insertion moved since the last call, so the insertion
-        odometer alone no longer predicts the tip (the overshoot limit restarts from the next image tip).
+        ``guide_moved``: joints other than the insertion moved since the last call (a re-orientation): the
+        image estimate and the axis describe the needle before the move, so they are dropped and a full
+        update starts from the new prior, however small the move (a 2° turn left as it was puts the refined
+        plane 3 mm off the tip of a deep needle, and the refined-only estimates that follow are skewed by as
+        much). The tip reference (image tip against the FK tip) is kept.
 
         An advance along the needle only moves the planned tip slice; a turn or a shift of the entry beyond
-        the reset thresholds (the robot re-oriented, e.g. after a retraction) drops the image estimate and
-        the axis and starts a full update from the new prior.
+        the reset thresholds also resets, as above, when the caller does not say the guide moved.
         """
         if not isinstance(prior, NeedlePrior):
             raise TrackerError(f"prior must be a NeedlePrior, got {type(prior).__name__}")
@@ -271,7 +275,7 @@ class ThreeSliceTracker:
             return
         ang = float(np.degrees(np.arccos(np.clip(float(prior.direction_patient @ ref.direction_patient), -1, 1))))
         shift = float(np.linalg.norm(prior.entry_patient - ref.entry_patient))
-        if ang > self.config.reset_angle_deg or shift > self.config.reset_shift_mm:
+        if guide_moved or ang > self.config.reset_angle_deg or shift > self.config.reset_shift_mm:
             self._prior_at_reset = prior
             self._cross.clear()
             self._axis = None
