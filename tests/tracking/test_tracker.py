@@ -227,16 +227,22 @@ def test_no_needle_in_view_is_a_miss_with_a_reason() -> None:
     assert trk.estimate is None and trk.path == "full"
 
 
-def test_reoriented_prior_restarts_from_the_prior() -> None:
+def _tracking_a_still_needle() -> tuple[ThreeSliceTracker, NeedlePrior]:
+    """A tracker past its first full update on a still needle, and its prior."""
     world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=6)
     trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
                             prior=_fk_prior(world))
     for _ in range(3):
         _step(trk, world)
     assert trk.estimate is not None and trk.path == "refined_only"
-    # A pure advance keeps the estimate; a turn of 10° (retract and re-orient) drops it.
     p = trk.prior
     assert p is not None
+    return trk, p
+
+
+def test_reoriented_prior_restarts_from_the_prior() -> None:
+    trk, p = _tracking_a_still_needle()
+    # A pure advance keeps the estimate; a turn of 10° (retract and re-orient) drops it.
     trk.update_prior(NeedlePrior(p.entry_patient, p.direction_patient, p.depth_mm + 3.0))
     assert trk.estimate is not None
     trk.update_prior(NeedlePrior(p.entry_patient, unit(p.direction_patient + np.array([0.0, 0.18, 0.0])), 10.0))
@@ -247,14 +253,7 @@ def test_reoriented_prior_restarts_from_the_prior() -> None:
 def test_any_guide_move_restarts_from_the_prior() -> None:
     """A 1° re-orientation is below the reset thresholds, but the caller says the guide moved: the old axis
     would put the refined plane off a deep needle's tip, so the orientation is measured again."""
-    world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=6)
-    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=0), tip_offset=ZERO,
-                            prior=_fk_prior(world))
-    for _ in range(3):
-        _step(trk, world)
-    assert trk.estimate is not None and trk.path == "refined_only"
-    p = trk.prior
-    assert p is not None
+    trk, p = _tracking_a_still_needle()
     turned = NeedlePrior(p.entry_patient, unit(p.direction_patient + np.array([0.0, 0.0175, 0.0])), p.depth_mm)
     trk.update_prior(turned)
     assert trk.estimate is not None and trk.path == "refined_only"  # not said: under the thresholds, kept
