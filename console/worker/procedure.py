@@ -542,6 +542,23 @@ class BiopsyProcedure:
         tip_on_line = entry + float(np.median(depths)) * axis
         return entry, tip_on_line, axis, self._window[-1][3]
 
+    def _advance(self, ctx: WorkerContext, step_mm: float, to_go_mm: float) -> None:
+        """Insert ``step_mm`` towards a target ``to_go_mm`` ahead, within the insertion joint's travel (by the
+        controller's counts; it refuses anything beyond): what is left is inserted, and a target beyond the
+        travel ends the procedure safely, saying by how much."""
+        links = self._need_links()
+        js = links.robot.joint_state
+        if js is None:
+            raise RobotError("no JOINT_STATE from the controller")
+        j = self.robot_model.joints[-1]
+        room = (int(self.robot_model.max_steps[-1]) - int(js.q[-1])) * j.step
+        if room < j.step / 2:
+            self._end_safely(ctx, "robot", f"the target lies {to_go_mm:.1f} mm beyond the insertion's travel "
+                                           f"(at its limit of {self.robot_model.max_steps[-1] * j.step:.0f} mm by "
+                                           "the controller's counts)")
+            return
+        self._move_needle(ctx, min(step_mm, room))
+
     def _confirmed_tip(self) -> tuple[float, float] | None:
         """(insertion still to go (mm, negative: beyond the target), lateral miss (mm)) of the tip, from the image
         tips of the needle held still since its last motion, on the averaged needle axis: the median of the
@@ -585,7 +602,7 @@ class BiopsyProcedure:
         if plan.decision == "continue":
             ahead = float(plan.ahead_mm)
             if ahead > c.insert_step_mm + c.final_approach_margin_mm:
-                self._move_needle(ctx, c.insert_step_mm)
+                self._advance(ctx, c.insert_step_mm, ahead)
                 return
             tip = self._confirmed_tip()
             if tip is None or tip[1] > c.target_tolerance_mm:
@@ -613,7 +630,10 @@ class BiopsyProcedure:
                     self._end_safely(ctx, "tracker", f"tip still {-confirmed:.1f} mm beyond the target after "
                                                      f"{c.max_pullbacks} pull-backs")
                     return
-            self._move_needle(ctx, min(c.insert_step_mm, confirmed))  # negative: pull back the overshoot
+            if confirmed < 0:
+                self._move_needle(ctx, confirmed)  # pull back the overshoot
+            else:
+                self._advance(ctx, min(c.insert_step_mm, confirmed), confirmed)
             return
         # replan / retract: bounded re-orientation (and retraction) from the planner.
         if plan.decision == "retract" and len(self._window) < c.min_estimates_to_retract:
