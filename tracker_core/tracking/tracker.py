@@ -552,20 +552,30 @@ class ThreeSliceTracker:
         return (abs(float(n @ planned.normal)) >= np.cos(np.radians(c.plane_match_deg))
                 and abs(float((p - planned.position) @ planned.normal)) <= c.plane_match_mm)
 
-    def _on_interim(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
-        """A refined frame that arrived during a full update before it could complete it: a refined-only
-        estimate from the axis known so far, reported for control but changing nothing here (the full update
-        goes on; its tip reference and movement baseline stay those of accepted full or refined updates)."""
+    def _read_refined(self, img: NDArray[np.generic], T: FloatArray,
+                      t: float) -> tuple[NeedleEstimate, TipVerdict, str] | MissEvent:
+        """A refined frame's estimate with its tip checked against the reference, its verdict, and why it is not
+        the whole needle ("" if it is); or a miss (no needle in the ROI, too low a confidence)."""
         est, why = self._locate(img, T)
         if est is None:
             return self._miss("refined", why, t)
         if est.confidence < self.config.min_confidence:
             return self._miss("refined", f"confidence {est.confidence:.2f} < {self.config.min_confidence}", t,
                               partial=est)
-        est, _ = self._limit_tip(est)
+        est, verdict = self._limit_tip(est)
         whole, why = self._is_whole(est)
-        if not whole:
-            return self._miss("refined", f"{why} (frame from before the full update's cross-sections)", t,
+        return est, verdict, "" if whole else why
+
+    def _on_interim(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
+        """A refined frame that arrived during a full update before it could complete it: a refined-only
+        estimate from the axis known so far, reported for control but changing nothing here (the full update
+        goes on; its tip reference and movement baseline stay those of accepted full or refined updates)."""
+        read = self._read_refined(img, T, t)
+        if isinstance(read, MissEvent):
+            return read
+        est, _, not_whole = read
+        if not_whole:
+            return self._miss("refined", f"{not_whole} (frame from before the full update's cross-sections)", t,
                               partial=est)
         prev = self._estimate
         mv = analyse_movement(prev, est, self.config.movement) if prev is not None else None
@@ -577,17 +587,12 @@ class ThreeSliceTracker:
         if path == "full" and not self._fresh_for_full(T, t):
             return self._on_interim(img, T, t)
         self._done("refined", t=t)
-        est, why = self._locate(img, T)
-        if est is None:
+        read = self._read_refined(img, T, t)
+        if isinstance(read, MissEvent):
             self._start_cycle("full")
-            return self._miss("refined", why, t)
-        if est.confidence < self.config.min_confidence:
-            self._start_cycle("full")
-            return self._miss("refined", f"confidence {est.confidence:.2f} < {self.config.min_confidence}", t,
-                              partial=est)
-        est, verdict = self._limit_tip(est)
-        whole, why = self._is_whole(est)
-        if not whole:
+            return read
+        est, verdict, why = read
+        if why:
             plane = _pose_from_T(T, img.shape[:2])
             try:
                 self._search_poses = self.planner.search_planes(self.predicted_needle(), plane)
