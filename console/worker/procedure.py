@@ -560,8 +560,8 @@ class BiopsyProcedure:
         self._move_needle(ctx, min(step_mm, room))
 
     def _confirmed_tip(self) -> tuple[float, float] | None:
-        """(insertion still to go (mm, negative: beyond the target), lateral miss (mm)) of the tip, from the image
-        tips of the needle held still since its last motion, on the averaged needle axis: the median of the
+        """(insertion still to go (mm, negative: beyond the target), lateral miss (mm)) of the tip, from the
+        estimates of the needle held still since its last motion, on the averaged needle axis: the median of the
         latest five, if at least ``min_estimates_to_reach`` of them lie within ``reach_agreement_mm`` of it in
         depth; else None (image again). The lateral miss is that of the median tip itself, not of the line
         averaged since the guide last moved (a biopsy samples where the tip is)."""
@@ -624,16 +624,15 @@ class BiopsyProcedure:
                                    f"{c.target_tolerance_mm} mm, {confirmed:+.2f} mm to go on "
                                    f"{len(self._still_tips)} estimates of the needle held still)")
                 return
-            if confirmed < 0:
-                self.n_pullbacks += 1
-                if self.n_pullbacks > c.max_pullbacks:
-                    self._end_safely(ctx, "tracker", f"tip still {-confirmed:.1f} mm beyond the target after "
-                                                     f"{c.max_pullbacks} pull-backs")
-                    return
-            if confirmed < 0:
-                self._move_needle(ctx, confirmed)  # pull back the overshoot
-            else:
+            if confirmed > 0:
                 self._advance(ctx, min(c.insert_step_mm, confirmed), confirmed)
+                return
+            self.n_pullbacks += 1
+            if self.n_pullbacks > c.max_pullbacks:
+                self._end_safely(ctx, "tracker", f"tip still {-confirmed:.1f} mm beyond the target after "
+                                                 f"{c.max_pullbacks} pull-backs")
+                return
+            self._move_needle(ctx, confirmed)  # pull back the overshoot along the line
             return
         # replan / retract: bounded re-orientation (and retraction) from the planner.
         if plan.decision == "retract" and len(self._window) < c.min_estimates_to_retract:
