@@ -117,6 +117,8 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
     rep: dict[str, Any] = {
         "reached_target": state is State.TARGET_REACHED,
         "outcome": outcome,
+        # The plan was refused (unreachable, or no room left for the correction loop): nothing moved.
+        "refused_at_planning": bool(refusals) and refusals[0].startswith("Plan:"),
         "final_state": state.value,
         "final_tip_patient_mm": s["final_tip_patient_mm"],
         "target_patient_mm": s["target_patient_mm"],

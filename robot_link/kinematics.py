@@ -226,7 +226,8 @@ class SerialNeedleRobot:
         q[self._n_pris], q[self._n_pris + 1] = psi_deg, th_deg
         return self.guide_pose(q)[:3, 3]
 
-    def _closed_form(self, target: FloatArray, n_d: FloatArray, entry: FloatArray | None) -> FloatArray | None:
+    def _closed_form(self, target: FloatArray, n_d: FloatArray, entry: FloatArray | None,
+                     max_insertion: float | None = None) -> FloatArray | None:
         ang = self._closed_form_angles(n_d)
         if ang is None:
             return None
@@ -237,7 +238,7 @@ class SerialNeedleRobot:
             o_d = entry - self.config.standoff_mm * n_d
         else:
             # On the needle line through the target, as close as the racks leave the guide (least slide travel).
-            t = float(np.clip((target - o_rot) @ n_d, ins.min, ins.max))
+            t = float(np.clip((target - o_rot) @ n_d, ins.min, ins.max if max_insertion is None else max_insertion))
             o_d = target - t * n_d
         A = np.column_stack([j.axis for j in self._motion[: self._n_pris]])
         s, *_ = np.linalg.lstsq(A, o_d - o_rot, rcond=None)
@@ -265,10 +266,12 @@ class SerialNeedleRobot:
 
     def _refine(
         self, x0_steps: FloatArray, target: FloatArray, n_d: FloatArray, entry: FloatArray | None,
-        bounded: bool, reg: float = 1e-3,
+        bounded: bool, reg: float = 1e-3, max_insertion_steps: float | None = None,
     ) -> FloatArray:
         lo = self.min_steps.astype(np.float64)
         hi = self.max_steps.astype(np.float64)
+        if max_insertion_steps is not None:
+            hi[-1] = min(hi[-1], max_insertion_steps)
         x0 = np.clip(x0_steps, lo, hi) if bounded else x0_steps
         if bounded:
             # least_squares needs x0 strictly inside the bounds.
@@ -284,13 +287,18 @@ class SerialNeedleRobot:
 
     def solve(
         self, target_robot: ArrayLike, entry_robot: ArrayLike | None = None,
-        direction_robot: ArrayLike | None = None,
+        direction_robot: ArrayLike | None = None, *, insertion_reserve_mm: float = 0.0,
     ) -> IKResult:
         """IK for a needle-tip target (robot mm), with an optional entry point or approach direction.
 
         Without either, the needle points from the home guide tip to the target. With an entry point
         the guide tip stops ``standoff_mm`` before it; with a direction, the guide sits on the line
         where the slides travel least. Returns whole steps, rounding error, and why not if unreachable.
+
+        ``insertion_reserve_mm``: travel of the insertion joint the plan must leave unused (the correction
+        loop's room to insert further when skipped steps or a re-orientation lengthen the path). A solution
+        that needs more is unreachable, with that reason; without an entry point the guide first slides
+        along the needle line towards the target to shorten the insertion, if the other joints allow.
         """
         t = np.asarray(target_robot, dtype=np.float64).reshape(-1)
         if t.shape != (3,) or not np.all(np.isfinite(t)):
@@ -314,16 +322,25 @@ class SerialNeedleRobot:
             what = "entry point and target coincide" if e is not None else "direction has zero length"
             raise KinematicsError(f"cannot define a needle direction: {what}")
         n_d = v / nv
+        ins = self.joints[-1]
+        reserve = float(insertion_reserve_mm)
+        if not (np.isfinite(reserve) and 0.0 <= reserve < ins.max - ins.min):
+            raise KinematicsError(f"insertion_reserve_mm must be in [0, {ins.max - ins.min:g}) mm, got {reserve}")
+        cap_mm = ins.max - reserve
+        cap_steps = float(np.floor(cap_mm / ins.step + 1e-9)) if reserve > 0 else None
 
-        q0 = self._closed_form(t, n_d, e) if self._has_closed_form else None
+        q0 = self._closed_form(t, n_d, e, cap_mm if reserve > 0 else None) if self._has_closed_form else None
         x0 = q0 / self._step if q0 is not None else np.zeros(self.n)
         # Unbounded refinement: the exact solution (closed form polished, or found from home).
         x_exact = self._refine(x0, t, n_d, e, bounded=False)
         q_exact = x_exact * self._step
         viol = self.limit_violations(q_exact, tol=1e-6)
+        if reserve > 0 and q_exact[-1] > cap_mm + 1e-6 and not any(x.joint == ins.name for x in viol):
+            viol.append(JointViolation(ins.name, float(q_exact[-1]), cap_mm, ins.unit))
         resid = self._residuals(x_exact, t, n_d, e, x_exact, 0.0)
         exact_ok = float(np.max(np.abs(resid))) < 1e-4
-        reasons = [str(v) for v in viol]
+        reasons = [self._reserve_reason(x, reserve) if x.joint == ins.name and reserve > 0 else str(x)
+                   for x in viol]
         if not exact_ok:
             reasons.append(f"no joint values put the needle on this target (residual {np.max(np.abs(resid)):.2f} mm)")
         reachable = not viol and exact_ok
@@ -331,16 +348,22 @@ class SerialNeedleRobot:
         # Nearest reachable pose; without an entry point hardly any pull back to the first guess, so the
         # guide is free to slide along the needle line.
         x_cmd = x_exact if reachable else self._refine(x_exact, t, n_d, e, bounded=True,
-                                                       reg=1e-3 if e is not None else 1e-7)
+                                                       reg=1e-3 if e is not None else 1e-7,
+                                                       max_insertion_steps=cap_steps)
         if not reachable and e is None:
             # Without an entry point the guide may sit anywhere on the needle line: if another place
-            # on it is within every limit, the target is reachable after all.
+            # on it is within every limit (and leaves the insertion reserve), the target is reachable after all.
             r = self._residuals(x_cmd, t, n_d, e, x_cmd, 0.0)
-            if float(np.max(np.abs(r))) < 1e-4 and not self.limit_violations(x_cmd * self._step, tol=1e-6):
+            q_c = x_cmd * self._step
+            if (float(np.max(np.abs(r))) < 1e-4 and not self.limit_violations(q_c, tol=1e-6)
+                    and q_c[-1] <= cap_mm + 1e-6):
                 reachable, viol, reasons = True, [], []
                 x_exact, q_exact = x_cmd, x_cmd * self._step
                 extra["guide_moved_along_needle"] = 1.0
-        steps = np.clip(np.rint(x_cmd), self.min_steps, self.max_steps).astype(np.int64)
+        hi_steps = self.max_steps.copy()
+        if cap_steps is not None and reachable:
+            hi_steps[-1] = min(int(hi_steps[-1]), int(cap_steps))
+        steps = np.clip(np.rint(x_cmd), self.min_steps, hi_steps).astype(np.int64)
         q_cmd = steps * self._step
         tip_cmd = self.needle_tip(q_cmd)
         n_cmd = self.guide_pose(q_cmd)[:3, 2]
@@ -359,6 +382,13 @@ class SerialNeedleRobot:
             direction_robot=n_d,
             extra=extra,
         )
+
+    def _reserve_reason(self, v: JointViolation, reserve: float) -> str:
+        ins = self.joints[-1]
+        if v.value > ins.max + 1e-6:
+            return str(v)
+        return (f"{ins.name} needs {v.value:.2f} {ins.unit}, leaving {ins.max - v.value:.2f} {ins.unit} of its "
+                f"{ins.max:g} {ins.unit} travel; the plan keeps {reserve:g} {ins.unit} for the correction loop")
 
 
 def load_default_robot() -> SerialNeedleRobot:

@@ -6,6 +6,9 @@ simulated suite: once open loop, once with the three-slice tracker and correctio
 procedure that ended "reached" with the simulator's REAL needle tip inside the lesion; a "reached" with the
 tip outside is a false success (counted apart: the worst outcome), and a procedure that ended safely
 (aborted) is a miss wherever the tip happened to be.
+A drawn lesion whose plan is refused (the target needs more of the insertion's travel than the plan may use,
+``ProcedureConfig.insertion_reserve_mm``: nothing moves) is not a biopsy: it is recorded in
+``refused_at_planning`` and the next seed is drawn, until ``trials`` biopsies ran (at most ``3 × trials`` draws).
 Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``.
 """
 
@@ -24,15 +27,30 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     n = int(opts.get("trials", 3 if args.quick else 50))
     kinds = opts.get("kinds", "box,sphere").split(",")
     trials: list[dict[str, Any]] = []
+    refusals: list[dict[str, Any]] = []
     summary: dict[str, Any] = {}
     for kind in kinds:
         hits = {True: 0, False: 0}
         false_claims = {True: 0, False: 0}
-        for i in tqdm(range(n), desc=f"hit-rate {kind}"):
+        refused: list[dict[str, Any]] = []
+        done = 0
+        bar = tqdm(total=n, desc=f"hit-rate {kind}")
+        for i in range(3 * n):
+            if done == n:
+                break
             seed = args.seed * 100_000 + i
+            pair: list[tuple[bool, dict[str, Any]]] = []
             for closed in (False, True):
                 sc = randomised_scenario(seed, lesion_kind=kind, closed_loop=closed)
                 rep = run_trial(sc).report
+                if rep.get("refused_at_planning"):
+                    refused.append({"lesion": kind, "seed": seed, "closed_loop": closed,
+                                    "target_patient_mm": list(sc.target), "outcome": rep["outcome"]})
+                    break  # the same plan for the other loop: not a biopsy either way
+                pair.append((closed, rep))
+            if len(pair) < 2:
+                continue
+            for closed, rep in pair:
                 inside = bool(rep.get("truth_tip_in_lesion"))
                 hit = bool(rep["reached_target"]) and inside
                 hits[closed] += hit
@@ -43,6 +61,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "final_tip_error_mm": rep.get("final_tip_error_mm"),
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
                                "n_retractions": rep["n_retractions"], "procedure_time_s": rep["procedure_time_s"]})
+            done += 1
+            bar.update()
+        bar.close()
+        if done < n:
+            raise RuntimeError(f"hit-rate {kind}: only {done} of {3 * n} drawn lesions could be planned "
+                               f"({len(refused)} refused at planning: {refused[-1]['outcome'] if refused else ''})")
+        summary[f"{kind}_refused_at_planning"] = len(refused)
+        refusals.extend(refused)
         summary[f"{kind}_closed_loop_hit_rate"] = hits[True] / n
         summary[f"{kind}_open_loop_hit_rate"] = hits[False] / n
         summary[f"{kind}_closed_loop_false_success_rate"] = false_claims[True] / n
@@ -52,4 +78,4 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     summary["open_loop_hit_rate"] = summary[f"{first}_open_loop_hit_rate"]
     summary["n_trials"] = n
     summary["lesion_kinds"] = kinds
-    return {"trials": trials, "summary": summary}
+    return {"trials": trials, "refused_at_planning": refusals, "summary": summary}

@@ -128,6 +128,14 @@ class ProcedureConfig:
     the tracker put at its odometer prediction because the mask ran on into the lesion counts: near the
     lesion that prediction is the better depth; see TrackerConfig.tip_overshoot_mm.)"""
     reach_agreement_mm: float = 1.0
+    insertion_reserve_mm: float = 5.0
+    """Travel of the insertion joint a plan must leave unused, so that the correction loop can insert further
+    than planned: about what the hit-rate runs needed beyond the plan (skipped insertion steps, 2 % of 100 mm,
+    and the guide's slide along the needle lost by whole tooth pitches, up to 3 mm). A target that needs more is
+    refused at planning with that reason (it was refused mid-procedure by the controller, or cut at the travel)."""
+    min_guide_skin_gap_mm: float = 1.5
+    """A plan whose guide tip would sit closer than this to the skin (found in the pre-op volume, to about a
+    1.5 mm voxel) along the needle line is refused: the guide must not press into the breast."""
     final_approach_margin_mm: float = 2.0
     """Within ``insert_step_mm`` plus this of the target, every step waits for the confirmed tip above."""
     max_final_looks: int = 15
@@ -330,19 +338,32 @@ class BiopsyProcedure:
         T_pr, tgt = self._need_plan_inputs()
         T_rp = invert_transform(T_pr)
         entry_r = None if self.entry_patient is None else transform_points(T_rp, self.entry_patient)
-        ik = self.robot_model.solve(transform_points(T_rp, tgt), entry_robot=entry_r)
+        c = self.config
+        ik = self.robot_model.solve(transform_points(T_rp, tgt), entry_robot=entry_r,
+                                    insertion_reserve_mm=c.insertion_reserve_mm)
         q = self.robot_model.from_steps(ik.steps)
         guide = self.robot_model.guide_pose(q)
         d_p = transform_vectors(T_pr, guide[:3, 2])
         g_p = transform_points(T_pr, guide[:3, 3])
         skin = self._skin(g_p, d_p)
         entry_p = skin if skin is not None else g_p
-        ctx.publish(ev.PlanReady(reachable=bool(ik.reachable), reason=ik.reason, q_steps=[int(s) for s in ik.steps],
+        reachable, reason = bool(ik.reachable), ik.reason
+        if reachable and skin is not None:
+            gap = float((skin - g_p) @ d_p)
+            if gap < c.min_guide_skin_gap_mm:
+                # The IK shortened the insertion by sliding the guide along the needle line, into the skin.
+                depth = float((tgt - skin) @ d_p)
+                reachable = False
+                reason = (f"the guide tip would sit {gap:.1f} mm from the skin (it must stay >= "
+                          f"{c.min_guide_skin_gap_mm:g} mm outside): the target lies {depth:.1f} mm beneath the skin "
+                          f"along this path and the plan leaves {c.insertion_reserve_mm:g} mm of the insertion's "
+                          "travel for the correction loop; choose an entry point nearer the target")
+        ctx.publish(ev.PlanReady(reachable=reachable, reason=reason, q_steps=[int(s) for s in ik.steps],
                                  entry_patient=np.asarray(entry_p).tolist(), target_patient=tgt.tolist(),
                                  direction_patient=np.asarray(d_p).tolist(),
                                  rounding_error_mm=float(ik.rounding_error_mm)))
-        if not ik.reachable:
-            raise RequestError(f"target not reachable: {ik.reason}")
+        if not reachable:
+            raise RequestError(f"target not reachable: {reason}")
         # The controller checks reachability itself (TGT_ → REACHABLE_TARGET) before it will move there.
         T_target = np.eye(4)
         T_target[:3, 3] = tgt

@@ -174,6 +174,40 @@ def test_too_deep_target_blames_the_insertion() -> None:
     assert res.violations[0].excess == pytest.approx(40.0, abs=1e-6)
 
 
+def test_insertion_reserve_slides_the_guide_along_the_needle_line_without_an_entry_point() -> None:
+    # Home guide tip (0, 0, 60) → a target 98 mm down a tilted line: with 5 mm of the 100 mm insertion kept
+    # for the correction loop the guide moves 3+ mm along the same line and the needle still ends on the target.
+    d = np.array([0.1, -0.05, 1.0]) / np.linalg.norm([0.1, -0.05, 1.0])
+    target = ROBOT.home_tip_robot + 98.0 * d
+    free = ROBOT.solve(target)
+    kept = ROBOT.solve(target, insertion_reserve_mm=5.0)
+    assert free.reachable and kept.reachable
+    q_free, q_kept = ROBOT.from_steps(free.steps), ROBOT.from_steps(kept.steps)
+    assert q_free[-1] == pytest.approx(98.0, abs=0.3)
+    assert q_kept[-1] <= 95.0 + 1e-9
+    # Independent check from forward kinematics: same line, same target, guide further along it.
+    o_free, _, tip_free = ROBOT.needle_pose(q_free)
+    o_kept, n_kept, tip_kept = ROBOT.needle_pose(q_kept)
+    assert np.linalg.norm(tip_kept - target) < 0.6 and np.linalg.norm(tip_free - target) < 0.6
+    assert np.degrees(np.arccos(np.clip(n_kept @ d, -1, 1))) < 0.5
+    assert (o_kept - o_free) @ d >= 2.9
+
+
+def test_insertion_reserve_refuses_a_fixed_entry_that_needs_the_travel_and_says_why() -> None:
+    # With an entry point the guide sits 3 mm before it: the insertion is fixed at 3 + 94 = 97 mm.
+    entry = np.array([0.0, 0.0, 63.0])
+    target = np.array([0.0, 0.0, 157.0])
+    assert ROBOT.solve(target, entry_robot=entry).reachable
+    res = ROBOT.solve(target, entry_robot=entry, insertion_reserve_mm=5.0)
+    assert not res.reachable
+    (v,) = res.violations
+    assert v.joint == "insertion" and v.value == pytest.approx(97.0, abs=1e-6) and v.limit == pytest.approx(95.0)
+    assert "leaving 3.00 mm of its 100 mm travel" in res.reason and "keeps 5 mm" in res.reason
+    assert not ROBOT.step_violations(res.steps)
+    with pytest.raises(KinematicsError, match="insertion_reserve_mm"):
+        ROBOT.solve(target, insertion_reserve_mm=-1.0)
+
+
 def test_degenerate_requests_are_refused() -> None:
     with pytest.raises(KinematicsError, match="coincide"):
         ROBOT.solve([0, 0, 100], entry_robot=[0, 0, 100])
