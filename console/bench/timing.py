@@ -4,13 +4,20 @@ the simulated robot's real step rates, for the procedure time against the paper'
 
 The tracking run holds the needle still (``act_on_estimates=False``) so that every period is the tracker's and
 the scanner's, not the robot's: "full" updates acquire entry, tip and refined slices; "refined" updates only the
-refined slice (every slice group then carries the refined plane). Options: ``updates=40``, ``procedure=1``.
+refined slice (every slice group then carries the refined plane). The simulated suite runs in a child process
+for the tracking run (``suite=process``, the default: as a console meets a real scanner, nothing but the console's
+work in its interpreter) or in the bench's own process (``suite=inprocess``: the simulator's numpy rendering then
+holds the interpreter lock against the tracker's processing). Options: ``updates=40``, ``procedure=1``,
+``suite=process``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -41,18 +48,36 @@ class TimedSegmenter:
         return out
 
 
-def tracking_periods(n_updates: int, seed: int) -> dict[str, Any]:
+def _start_suite(sc: Scenario, out_of_process: bool, tmp: Path) -> Any:
+    """The simulated suite in this process (it then shares the interpreter lock with the tracker), or in a
+    child process (``needle-console sim world``), as a console meets a real scanner and controller."""
+    if not out_of_process:
+        suite = suite_for_scenario(sc).start()
+        return suite, suite.robot.port
+    from console.sim_process import SimSuiteProcess
+
+    path = tmp / "timing-scenario.json"
+    path.write_text(json.dumps({"seed": sc.seed,
+                                "robot": {"step_rate_loaded_hz": sc.step_rate_loaded_hz,
+                                          "step_rate_unloaded_hz": sc.step_rate_unloaded_hz},
+                                "scanner": {"volume_duration_s": sc.volume_duration_s}}))
+    proc = SimSuiteProcess(path).start()
+    return proc, proc.robot_port
+
+
+def tracking_periods(n_updates: int, seed: int, out_of_process: bool = True) -> dict[str, Any]:
     from tracker_core.segmentation import load_segmenter
 
     sc = Scenario(seed=seed, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
                   source="timing")
-    suite = suite_for_scenario(sc).start()
+    tmp = tempfile.TemporaryDirectory(prefix="needle-timing-")
+    suite, robot_port = _start_suite(sc, out_of_process, Path(tmp.name))
     seg = TimedSegmenter(load_segmenter())
     est: list[ev.NeedleEstimate] = []
     try:
         cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
                               scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
-                              robot_port=suite.robot.port, act_on_estimates=False)
+                              robot_port=robot_port, act_on_estimates=False)
         proc = BiopsyProcedure(cfg, segmenter=seg)
         w = ProcedureWorker(proc, synchronous=True)
         w.subscribe(lambda e: est.append(e) if isinstance(e, ev.NeedleEstimate) else None)
@@ -69,6 +94,7 @@ def tracking_periods(n_updates: int, seed: int) -> dict[str, Any]:
         w.stop()
     finally:
         suite.stop()
+        tmp.cleanup()
     # A full update's period: from the start of its entry cross-section's acquisition to its estimate, i.e.
     # the frames it spans plus one slice's acquisition plus the processing of the last frame. (Refined frames
     # that arrive while a full update still waits for its cross-sections give refined-only estimates.)
@@ -86,8 +112,11 @@ def _median(x: list[float]) -> float | None:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     opts = extra_options(args)
     n = int(opts.get("updates", 12 if args.quick else 40))
-    tp = tracking_periods(n, args.seed)
-    trials: list[dict[str, Any]] = [{"kind": "tracking", **{k: v for k, v in tp.items()}}]
+    where = opts.get("suite", "process")
+    if where not in ("process", "inprocess"):
+        raise ValueError(f"bench timing: suite must be 'process' or 'inprocess', got {where!r}")
+    tp = tracking_periods(n, args.seed, out_of_process=where == "process")
+    trials: list[dict[str, Any]] = [{"kind": "tracking", "suite": where, **{k: v for k, v in tp.items()}}]
     summary: dict[str, Any] = {
         "update_period_s_full_median": _median(tp["full"]),
         "update_period_s_refined_median": _median(tp["refined"]),
@@ -96,6 +125,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "segmentation_ms_median": _median(tp["segmentation_ms"]),
         "command_rtt_ms_median": _median(tp["rtt_ms"]),
         "slice_period_s": 0.289,
+        "simulated_suite": "child process" if where == "process" else "in the console's process",
         "n_full_updates": len(tp["full"]), "n_refined_updates": len(tp["refined"]),
         "paper_update_period_s_full": 11.98, "paper_update_period_s_refined": 1.63,
     }

@@ -448,6 +448,50 @@ def test_a_refined_frame_in_flight_when_a_full_update_starts_does_not_complete_i
     assert _tip_error(full, world) < 1.0
 
 
+def test_a_refined_frame_planned_before_the_cross_sections_completes_the_full_update_if_it_holds_the_needle(
+) -> None:
+    """The scanner starts the refined slice before the tip cross-section is read: a refined frame acquired after
+    both cross-sections in the plane planned before them completes the full update when the line they give
+    lies in that plane (three slices, not four); a plane the needle leaves does not."""
+    from tracker_core.geometry import rotation_about_axis
+    from tracker_core.geometry.slice_pose import SlicePose
+
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 35.0, seed=6)
+    for tilt_deg, completes in ((0.0, True), (6.0, False)):
+        trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=1), tip_offset=ZERO,
+                                prior=_fk_prior(world))
+        first = _track_to_estimate(trk, world)
+        assert first.path == "full" and trk.path == "full"
+        world.depth += 1.0
+        p = _fk_prior(world)
+        trk.update_prior(NeedlePrior(p.entry_patient, p.direction_patient, world.depth))
+        old = first.plane
+        if tilt_deg:
+            # The old plane turned about its in-plane perpendicular to the needle, through the needle's midpoint:
+            # the tip leaves it by ~2 mm.
+            a = world.direction
+            w = np.cross(old.normal, a)
+            R = rotation_about_axis(w / np.linalg.norm(w), np.radians(tilt_deg))
+            old = SlicePose.from_normal(old.position, R @ old.normal, read_hint=R @ a).normalized_for_access_i()
+        acqs = trk.next_acquisitions()
+        assert [a.purpose for a in acqs] == ["entry", "tip", "refined"]
+        for a in acqs[:2]:
+            img, T, t = world.acquire(a)
+            trk.on_frame(a.group, img, T, t)
+        refined_group = trk.config.refined_group
+        img, T, t = world.acquire(Acquisition(refined_group, old, "refined"))
+        ev = trk.on_frame(refined_group, img, T, t)
+        if completes:
+            assert isinstance(ev, EstimateEvent) and ev.path == "full" and not ev.interim
+            assert ev.cycle_s == pytest.approx(2 * 0.289, abs=1e-6)
+            assert _tip_error(ev, world) < 1.0
+            assert not trk.next_acquisitions() or trk.next_acquisitions()[0].purpose != "refined" \
+                or trk.path != "full"
+        else:
+            assert not (isinstance(ev, EstimateEvent) and ev.path == "full" and not ev.interim)
+            assert [a.purpose for a in trk.next_acquisitions()] == ["refined"]
+
+
 def test_the_tip_reference_holds_across_a_re_orientation() -> None:
     """After a retraction and re-orientation the first image tips can already run into the lesion: the
     reference (image tip against the FK tip) carries over the guide move."""

@@ -126,6 +126,11 @@ class TrackerConfig:
     """An estimate below this confidence is reported as a miss (with the estimate as ``partial``)."""
     plane_match_mm: float = 0.5
     plane_match_deg: float = 0.5
+    fresh_plane_tol_mm: float = 1.0
+    """A refined frame acquired after both of a full update's cross-sections completes it when the needle line
+    they give lies within this of the frame's plane over the needle's whole length (well inside the 5 mm
+    slab), even if the plane was planned before them: the scanner starts the refined slice before the tip
+    cross-section is read, and re-planning from an axis that moved by its noise alone would cost a fourth slice."""
     b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
     def __post_init__(self) -> None:
@@ -536,21 +541,27 @@ class ThreeSliceTracker:
 
     def _fresh_for_full(self, T: FloatArray, t: float) -> bool:
         """Whether a refined frame can complete the current full update: acquired after both of this cycle's
-        cross-sections, in the plane planned from the axis they gave (a frame in flight still shows the plane
-        planned before them: the round-robin scanner's next group starts before the last frame is read)."""
+        cross-sections, in a plane that holds the needle line they gave — the plane planned from it, or one
+        planned before them that contains that line to ``fresh_plane_tol_mm`` (the round-robin scanner starts
+        the refined slice before the tip cross-section is read). A frame acquired before the cross-sections,
+        or in a plane the fresh line leaves, does not (it gives an interim estimate)."""
         if ("entry", 0) in self._pending or ("tip", 0) in self._pending:
             return False
         e, tp = self._cross.get("entry"), self._cross.get("tip")
         if e is None or tp is None or t <= max(e.acquired_at, tp.acquired_at):
             return False
+        needle = self.predicted_needle()
         try:
-            planned = self.planner.plan_refined(self.predicted_needle())
+            planned = self.planner.plan_refined(needle)
         except PlanningError:
             return False
         n, p = _plane_of(T)
         c = self.config
-        return (abs(float(n @ planned.normal)) >= np.cos(np.radians(c.plane_match_deg))
-                and abs(float((p - planned.position) @ planned.normal)) <= c.plane_match_mm)
+        if (abs(float(n @ planned.normal)) >= np.cos(np.radians(c.plane_match_deg))
+                and abs(float((p - planned.position) @ planned.normal)) <= c.plane_match_mm):
+            return True
+        ends = np.stack([needle.entry_patient, needle.entry_patient + needle.depth_mm * needle.direction_patient])
+        return float(np.max(np.abs((ends - p) @ n))) <= c.fresh_plane_tol_mm
 
     def _read_refined(self, img: NDArray[np.generic], T: FloatArray,
                       t: float) -> tuple[NeedleEstimate, TipVerdict, str] | MissEvent:
