@@ -50,7 +50,8 @@ def _plan(centre: tuple[float, float, float]) -> tuple[BiopsyProcedure, list[ev.
 
 
 def test_a_target_near_the_insertion_travel_is_planned_with_the_reserve_kept():
-    # The hit-rate draw of seed 27: planned at the full 100 mm before; 5 mm are now kept.
+    # The lesion centre the hit-rate bench draws for seed 27 (there on another phantom), on this suite's phantom:
+    # planned at the full 100 mm of insertion before; 5 mm are now kept.
     target = (20.2, -18.7, 1.0)
     proc, events, T_pr, _ = _plan(target)
     (plan,) = [e for e in events if isinstance(e, ev.PlanReady)]
@@ -69,7 +70,7 @@ def test_a_target_near_the_insertion_travel_is_planned_with_the_reserve_kept():
 
 
 def test_a_target_too_deep_for_the_reserve_is_refused_at_planning_with_the_reason():
-    # The hit-rate draw of seed 49: 95.5 mm beneath the skin along the home line.
+    # The lesion centre the hit-rate bench draws for seed 49: about 95 mm beneath the skin along the home line.
     proc, events, _, q_real = _plan((24.5, -12.9, 13.0))
     (plan,) = [e for e in events if isinstance(e, ev.PlanReady)]
     assert not plan.reachable
