@@ -278,13 +278,7 @@ def plan_correction(
     T_rp = invert_transform(T_pr)
     base = reref.astype(np.int64)
     ik = robot.solve(transform_points(T_rp, tgt), entry_robot=transform_points(T_rp, entry))
-    # The IK's steps are real joint positions; the controller's counts after REREF_ still differ from the real
-    # joints by whatever the per-update bound left unreferenced (a joint that lost 3 tooth pitches, 12 steps,
-    # is re-referenced by max_correction_steps now and the rest on a later update). The set-points carry that
-    # rest, so that the real joints, not the counts, end on the new line.
-    rest = (d_round - (reref - qb)).astype(np.int64)
     goal = ik.steps.copy()
-    goal[:-1] = np.clip(goal[:-1] - rest[:-1], robot.min_steps[:-1], robot.max_steps[:-1])
     sp = goal.copy()
     # Bounded re-orientation: guide joints move at most max_reorient_steps from the re-referenced counts.
     sp[:-1] = np.clip(goal[:-1], base[:-1] - pol.max_reorient_steps, base[:-1] + pol.max_reorient_steps)
@@ -294,7 +288,7 @@ def plan_correction(
         note += f"; target not reachable exactly ({ik.reason}), nearest pose used"
     if partial:
         note += f"; re-orientation bounded to {pol.max_reorient_steps} steps per joint, more on the next update"
-    info = {"ik_target_error_mm": ik.target_error_mm, "unreferenced_steps": float(np.abs(rest[:-1]).sum())}
+    info = {"ik_target_error_mm": ik.target_error_mm}
     if depth <= pol.replan_max_depth_mm:
         sp[-1] = base[-1]
         why = f"predicted miss {miss:.2f} mm > {pol.tolerance_mm} mm, needle not in tissue ({depth:.1f} mm): re-plan"

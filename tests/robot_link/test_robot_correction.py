@@ -142,35 +142,6 @@ def test_decisions_continue_replan_retract(controller: SimController) -> None:
     assert plan.decision == "continue" and plan.reref_steps is None and plan.miss_mm < 0.5
 
 
-def test_a_re_orientation_puts_the_real_joints_on_the_line_when_the_reref_bound_leaves_some_unreferenced(
-        controller: SimController) -> None:
-    """Yaw lost 3 tooth pitches (12 steps, 6°) but REREF_ moves a count by at most 8 per update: the counts stay
-    4 steps off. The set-points of the retraction carry those 4, so the REAL needle line (FK of set-points plus
-    what is still unreferenced) passes the target; set-points taken as real would miss by millimetres."""
-    T_pr = controller.T_patient_robot_true
-    q_real = [20, 0, 8, -2, -6, 200]
-    q_bel = [20, 0, 8, 10, -6, 200]
-    target_steps = [20, 0, 8, 10, -6, 340]
-    target = transform_points(T_pr, ROBOT.needle_tip_steps(target_steps))
-    tr = _truth_at(controller, q_real, q_bel)
-    plan = plan_correction(ROBOT, T_pr, q_bel, observe(tr), target, suspect_joints=["yaw"])
-    assert plan.decision == "retract" and plan.limited
-    assert plan.reref_steps == [20, 0, 8, 2, -6, 200]  # 8 of the 12 steps re-referenced
-    assert plan.extra["unreferenced_steps"] == 4.0
-    sp = np.asarray(plan.joints_setpoint)
-    still_off = np.subtract(q_real, plan.reref_steps)  # real − counts after REREF_: yaw −4
-    assert still_off.tolist() == [0, 0, 0, -4, 0, 0]
-    tgt_r = ROBOT.needle_tip_steps(target_steps)
-
-    def miss(q_steps: np.ndarray) -> float:
-        o, n, _ = ROBOT.needle_pose(ROBOT.from_steps(q_steps))
-        v = tgt_r - o
-        return float(np.linalg.norm(v - (v @ n) * n))
-
-    assert miss(sp + still_off) < 1.0  # where the real joints go
-    assert miss(sp) > 2.0  # had the counts been taken as real
-
-
 def test_reorientation_is_bounded_per_update(controller: SimController) -> None:
     T_pr = controller.T_patient_robot_true
     on_path = transform_points(T_pr, ROBOT.needle_tip_steps([20, 0, 8, 10, -6, 240]))
