@@ -485,8 +485,9 @@ def test_a_refined_frame_planned_before_the_cross_sections_completes_the_full_up
             assert isinstance(ev, EstimateEvent) and ev.path == "full" and not ev.interim
             assert ev.cycle_s == pytest.approx(2 * 0.289, abs=1e-6)
             assert _tip_error(ev, world) < 1.0
-            assert not trk.next_acquisitions() or trk.next_acquisitions()[0].purpose != "refined" \
-                or trk.path != "full"
+            # Completed: with full_every=1 the next update is a new full cycle, not the old one's refined slice.
+            assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+            assert trk.estimate is ev.estimate
         else:
             assert not (isinstance(ev, EstimateEvent) and ev.path == "full" and not ev.interim)
             assert [a.purpose for a in trk.next_acquisitions()] == ["refined"]

@@ -39,7 +39,7 @@ from tracker_core.localization import (
 from .axis_estimate import AxisEstimate, CrossSectionObservation, CrossSectionPurpose, axis_from_cross_sections
 from .movement import Movement, MovementConfig, analyse_movement
 from .roi_gate import DetectionLike, gate_cross_section, gate_refined
-from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner
+from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner, plane_contains_line
 
 Purpose = Literal["entry", "tip", "refined", "search"]
 #: How an estimate's tip relates to the odometer prediction ("image": no usable reference yet; "agrees";
@@ -539,29 +539,21 @@ class ThreeSliceTracker:
         return False, (f"needle seen over {est.length_mm:.1f} mm of the {expected:.1f} mm predicted "
                        f"(< {c.whole_fraction:.0%})")
 
-    def _fresh_for_full(self, T: FloatArray, t: float) -> bool:
+    def _fresh_for_full(self, T: FloatArray, shape: tuple[int, int], t: float) -> bool:
         """Whether a refined frame can complete the current full update: acquired after both of this cycle's
-        cross-sections, in a plane that holds the needle line they gave — the plane planned from it, or one
-        planned before them that contains that line to ``fresh_plane_tol_mm`` (the round-robin scanner starts
-        the refined slice before the tip cross-section is read). A frame acquired before the cross-sections,
-        or in a plane the fresh line leaves, does not (it gives an interim estimate)."""
+        cross-sections, in a plane that holds the needle line they gave to ``fresh_plane_tol_mm`` — the plane
+        planned from that line, or one planned before them (the round-robin scanner starts the refined slice
+        before the tip cross-section is read). A frame acquired before the cross-sections, or in a plane the
+        fresh line leaves, does not (it gives an interim estimate)."""
         if ("entry", 0) in self._pending or ("tip", 0) in self._pending:
             return False
         e, tp = self._cross.get("entry"), self._cross.get("tip")
         if e is None or tp is None or t <= max(e.acquired_at, tp.acquired_at):
             return False
         needle = self.predicted_needle()
-        try:
-            planned = self.planner.plan_refined(needle)
-        except PlanningError:
-            return False
-        n, p = _plane_of(T)
-        c = self.config
-        if (abs(float(n @ planned.normal)) >= np.cos(np.radians(c.plane_match_deg))
-                and abs(float((p - planned.position) @ planned.normal)) <= c.plane_match_mm):
-            return True
-        ends = np.stack([needle.entry_patient, needle.entry_patient + needle.depth_mm * needle.direction_patient])
-        return float(np.max(np.abs((ends - p) @ n))) <= c.fresh_plane_tol_mm
+        off = plane_contains_line(_pose_from_T(T, shape), needle.entry_patient, needle.direction_patient,
+                                  needle.depth_mm)
+        return off <= self.config.fresh_plane_tol_mm
 
     def _read_refined(self, img: NDArray[np.generic], T: FloatArray,
                       t: float) -> tuple[NeedleEstimate, TipVerdict, str] | MissEvent:
@@ -595,7 +587,7 @@ class ThreeSliceTracker:
 
     def _on_refined(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
         path = self._path
-        if path == "full" and not self._fresh_for_full(T, t):
+        if path == "full" and not self._fresh_for_full(T, img.shape[:2], t):
             return self._on_interim(img, T, t)
         self._done("refined", t=t)
         read = self._read_refined(img, T, t)
