@@ -70,31 +70,30 @@ def tracking_periods(n_updates: int, seed: int, out_of_process: bool = True) -> 
 
     sc = Scenario(seed=seed, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
                   source="timing")
-    tmp = tempfile.TemporaryDirectory(prefix="needle-timing-")
-    suite, robot_port = _start_suite(sc, out_of_process, Path(tmp.name))
     seg = TimedSegmenter(load_segmenter())
     est: list[ev.NeedleEstimate] = []
-    try:
-        cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
-                              scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
-                              robot_port=robot_port, act_on_estimates=False)
-        proc = BiopsyProcedure(cfg, segmenter=seg)
-        w = ProcedureWorker(proc, synchronous=True)
-        w.subscribe(lambda e: est.append(e) if isinstance(e, ev.NeedleEstimate) else None)
-        reqs = guided_requests(sc)
-        for r in reqs[:-1]:
-            w.submit(r)
-        w.submit(rq.InsertStep(depth_mm=30.0))
-        w.submit(reqs[-1])
-        t0 = time.time()
-        while w.state is State.TRACKING and len(est) < n_updates and time.time() - t0 < 300:
-            w.step()
-        assert proc.links is not None
-        rtt = [1000 * r for r in proc.links.scanner.rtt_s]
-        w.stop()
-    finally:
-        suite.stop()
-        tmp.cleanup()
+    with tempfile.TemporaryDirectory(prefix="needle-timing-") as tmp:
+        suite, robot_port = _start_suite(sc, out_of_process, Path(tmp))
+        try:
+            cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
+                                  scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
+                                  robot_port=robot_port, act_on_estimates=False)
+            proc = BiopsyProcedure(cfg, segmenter=seg)
+            w = ProcedureWorker(proc, synchronous=True)
+            w.subscribe(lambda e: est.append(e) if isinstance(e, ev.NeedleEstimate) else None)
+            reqs = guided_requests(sc)
+            for r in reqs[:-1]:
+                w.submit(r)
+            w.submit(rq.InsertStep(depth_mm=30.0))
+            w.submit(reqs[-1])
+            t0 = time.time()
+            while w.state is State.TRACKING and len(est) < n_updates and time.time() - t0 < 300:
+                w.step()
+            assert proc.links is not None
+            rtt = [1000 * r for r in proc.links.scanner.rtt_s]
+            w.stop()
+        finally:
+            suite.stop()
     # A full update's period: from the start of its entry cross-section's acquisition to its estimate, i.e.
     # the frames it spans plus one slice's acquisition plus the processing of the last frame. (Refined frames
     # that arrive while a full update still waits for its cross-sections give refined-only estimates.)

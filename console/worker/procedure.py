@@ -351,7 +351,7 @@ class BiopsyProcedure:
         if reachable and skin is not None:
             gap = float((skin - g_p) @ d_p)
             if gap < c.min_guide_skin_gap_mm:
-                # The IK shortened the insertion by sliding the guide along the needle line, into the skin.
+                # E.g. the IK kept the insertion reserve by sliding the guide along the needle line into the skin.
                 depth = float((tgt - skin) @ d_p)
                 reachable = False
                 reason = (f"the guide tip would sit {gap:.1f} mm from the skin (it must stay >= "
