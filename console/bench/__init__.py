@@ -19,6 +19,7 @@ BENCHES: dict[str, str] = {
     "timing": "console.bench.timing",
     "fluoro": "console.bench.fluoro",
     "robot-link": "robot_link.link_bench",
+    "ui-response": "console.ui.response_bench",
 }
 
 

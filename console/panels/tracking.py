@@ -58,19 +58,24 @@ class TrackingPanel:
         self._key: object = None
         self._plot_key: object = None
         self._frames_key: object = None
+        self._moving = False
+        """The robot was moving at the last refresh (the acknowledgement says the request waits for it)."""
 
     def _sender(self, button: viser.GuiButtonHandle, make: Any) -> Any:
         async def cb(event: Any) -> None:  # on viser's event loop: a queue put and one message, no blocking
             t_ms = 1000.0 * time.time()
             if self.ctx.submit(make(), event.client):
                 # immediate acknowledgement in the browser, before the worker answers (data-t-server: when
-                # the server got the click, unix ms, so a test can split the round trip)
+                # the server got the click, unix ms, so a test can split the round trip). The worker takes
+                # requests between pieces of work; a robot motion under way is finished first.
+                wait = " · after the needle's current motion" if self._moving else ""
                 self.ack.content = (f"<div id='ui-ack' data-ack='{esc(button.label)}' data-t-server='{t_ms:.1f}' "
-                                    f"style='font-size:11px;"
-                                    f"color:#8b949e'>{esc(button.label)} requested {_clock(time.time())}</div>")
+                                    f"style='font-size:11px;color:#8b949e'>{esc(button.label)} requested "
+                                    f"{_clock(time.time())}{wait}</div>")
         return cb
 
     def update(self, s: Snapshot) -> None:
+        self._moving = bool(s.joints is not None and s.joints.moving)
         gate(self.start, "StartTracking", s.state)
         label = "Resume tracking" if s.state is State.PAUSED else "Start tracking"
         if self.start.label != label:

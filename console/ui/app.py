@@ -15,9 +15,12 @@ patient frame (LPS mm, see :mod:`console.ui.scene`).
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -58,6 +61,7 @@ from .model import GROUP_NAMES, ConsoleModel, Snapshot, kinematic_needle
 from .mpr import (
     PLANES,
     PlaneImage,
+    crop_around,
     crop_to_tissue,
     display_oriented,
     extract_plane,
@@ -108,14 +112,28 @@ class _ClientControls:
 
 
 class ConsoleApp:
-    """The browser console for one worker. ``start()`` serves it; ``url`` is where to open it."""
+    """The browser console for one worker. ``start()`` serves it; ``url`` is where to open it.
+
+    The 2D views and panels refresh at ≤ ``refresh_hz`` (at once after a state change, a refusal or a fault);
+    what streams into the 3D scene (live slices at their pose, estimated and kinematic needle) at ≤
+    ``scene_stream_hz``: every message to the 3D scene makes the page render a frame, and while the page is
+    rendering, the GUI's own updates wait behind it.
+    """
+
+    TRACKING_HIDES: tuple[str, ...] = ("preop", "body")
+    """Layers hidden when tracking starts (the operator may show them again)."""
+    LIVE_3D_MARGIN_MM = 30.0
+    LIVE_3D_MIN_SIDE_MM = 80.0
+    """How much of a live slice the 3D scene shows around the needle and the target (see ``crop_around``)."""
 
     def __init__(self, worker: ProcedureWorker, host: str = "127.0.0.1", port: int = 0, *,
-                 refresh_hz: float = 5.0, title: str = "needle-console") -> None:
+                 refresh_hz: float = 5.0, scene_stream_hz: float = 1.0, title: str = "needle-console") -> None:
         if not 0 <= port <= 65535:
             raise ValueError(f"port must be 0..65535, got {port}")
         if refresh_hz <= 0:
             raise ValueError(f"refresh_hz must be > 0, got {refresh_hz}")
+        if scene_stream_hz <= 0:
+            raise ValueError(f"scene_stream_hz must be > 0, got {scene_stream_hz}")
         self.worker = worker
         self.host = host
         self._port_requested = port
@@ -136,7 +154,9 @@ class ConsoleApp:
         self.display_volume: Any = None
         """The pre-op volume cropped to the tissue (what the planes and surfaces show)."""
         self._scene_keys: dict[str, object] = {}
-        self._preop_auto_hidden = False
+        self._tracking_layout = False
+        self.scene_stream_period_s = 1.0 / scene_stream_hz
+        self._last_stream = -1e9
         self._refresh_lock = threading.Lock()
         self._last_fault_note: dict[str, float] = {}
         self.refreshes = 0
@@ -387,12 +407,14 @@ class ConsoleApp:
     # ------------------------------------------------------------------ refresh
     def _refresh_loop(self) -> None:
         last = 0.0
+        changed, urgent = self.model.changed, self.model.urgent
         while not self._stop.is_set():
-            self.model.changed.wait(self.refresh_period_s)
+            changed.wait(self.refresh_period_s)
             wait = self.refresh_period_s - (time.monotonic() - last)
             if wait > 0:
-                time.sleep(wait)
-            self.model.changed.clear()
+                urgent.wait(wait)  # a state change, refusal or fault is shown at once
+            urgent.clear()
+            changed.clear()
             last = time.monotonic()
             if self._stop.is_set():
                 break
@@ -409,23 +431,39 @@ class ConsoleApp:
 
     def _refresh(self) -> None:
         s = self.model.snapshot()
+        now = time.monotonic()
+        stream = now - self._last_stream >= self.scene_stream_period_s  # the stream's turn (used if it sends)
+        # The 2D side first, flushed on its own: viser's page applies a batch of GUI-only messages at once,
+        # but one that also touches the 3D scene waits for the next rendered frame (seconds with software GL).
         self._notices()
         for p in self._panels:
             p.update(s)
         self.display_panel.update_measure()
-        if s.state is State.TRACKING and not self._preop_auto_hidden:
-            # once tracking runs, the live slices at their true pose matter more than the pre-op planes
-            # (which would hide them); the operator can show them again under View → Layers
-            self._preop_auto_hidden = True
-            set_value(self.display_panel.layers["preop"], False)
+        scene_jobs: list[Callable[[], None]] = []
+        self._refresh_preop_views(s, scene_jobs)
+        live_jobs: list[Callable[[], None]] = []
+        self._refresh_live_views(s, live_jobs, stream)
+        if self.server is not None:
+            self.server.flush()
+            time.sleep(0.01)  # let viser's event loop send that window before the 3D messages below queue up
+        # Then the 3D scene.
+        if s.state is State.TRACKING and not self._tracking_layout:
+            # Once tracking runs, the live slices at their true pose matter more than the pre-op planes (which
+            # would hide them) and the skin surface (the most expensive thing to draw, over the whole view);
+            # the operator can show them again under View → Layers.
+            self._tracking_layout = True
+            for layer in self.TRACKING_HIDES:
+                set_value(self.display_panel.layers[layer], False)
             if s.target is not None:  # and bring the needle's neighbourhood into view
                 self.scene.frame_volume(np.asarray(s.target.target_patient, dtype=np.float64), 220.0)
         if s.volume is not None and s.volume_version != self._volume_version:
             self._volume_version = s.volume_version
             self._new_volume(s)
-        self._refresh_scene(s)
-        self._refresh_preop_views(s)
-        self._refresh_live_views(s)
+        streamed = self._refresh_scene(s, stream)
+        for job in scene_jobs + live_jobs:
+            job()
+        if streamed or live_jobs:
+            self._last_stream = now
         self.refreshes += 1
 
     def _notices(self) -> None:
@@ -489,7 +527,8 @@ class ConsoleApp:
                           tip=None if e is None else np.asarray(e.tip_patient),
                           measure=self.selection.measure)
 
-    def _refresh_preop_views(self, s: Snapshot) -> None:
+    def _refresh_preop_views(self, s: Snapshot, scene_jobs: list[Callable[[], None]]) -> None:
+        """Re-render the pre-op 2D views that changed; their 3D planes are queued on ``scene_jobs``."""
         vol = self.display_volume
         if vol is None:
             return
@@ -511,15 +550,21 @@ class ConsoleApp:
             w, lv = view.wl()
             view.image.image = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks,
                                             scale=display_scale(pi.shape[1]))
-            if not show3d and self.scene.plane_geometry(f"/preop/{plane}") is not None:
-                self.scene.set_plane_visible(f"/preop/{plane}", False)  # hidden: do not re-send its texture
-                continue
-            rgb3d = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks, scale=2,
-                                 annotate=False)
-            self.scene.show_plane(f"/preop/{plane}", rgb3d, pi.T_patient_pixel, pi.shape, pickable=True,
-                                  visible=show3d)
+            scene_jobs.append(functools.partial(self._preop_plane_3d, plane, pi, marks, w, lv, show3d))
 
-    def _refresh_live_views(self, s: Snapshot) -> None:
+    def _preop_plane_3d(self, plane: str, pi: PlaneImage, marks: SliceMarks, w: float, lv: float,
+                        show3d: bool) -> None:
+        if not show3d and self.scene.plane_geometry(f"/preop/{plane}") is not None:
+            self.scene.set_plane_visible(f"/preop/{plane}", False)  # hidden: do not re-send its texture
+            return
+        rgb3d = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks, scale=2,
+                             annotate=False)
+        self.scene.show_plane(f"/preop/{plane}", rgb3d, pi.T_patient_pixel, pi.shape, pickable=True,
+                              visible=show3d)
+
+    def _refresh_live_views(self, s: Snapshot, scene_jobs: list[Callable[[], None]], stream: bool) -> None:
+        """Re-render the live 2D views that changed; when ``stream`` (the 3D scene's turn), their planes at
+        their true pose are queued on ``scene_jobs`` too."""
         d = self.display_panel
         est_key = s.estimate.seq if s.estimate else None
         for g, f in s.frames.items():
@@ -534,31 +579,60 @@ class ConsoleApp:
                 w0, l0 = intensity_window(img)
                 view.set_range(w0, l0, w0)
             key = (s.frame_versions.get(g), view.wl(), est_key, self.selection.version, d.show("live"))
-            if self._render_key.get(key_name) == key:
+            redo_2d = self._render_key.get(key_name) != key
+            redo_3d = stream and self._render_key.get(key_name + "/3d") != key
+            if not (redo_2d or redo_3d):
                 continue
-            self._render_key[key_name] = key
             T = np.asarray(f.T_patient_pixel, dtype=np.float64)
             img, T, masks = display_oriented(img, T, _mask_list(f.masks, img.shape))
             marks = self._marks(s)
             marks.masks = masks
-            lat = 1000.0 * (f.received_at_s - f.acquired_at_s)
-            marks.title = GROUP_NAMES.get(g, f"group {g}")
-            marks.top_right = time.strftime("%H:%M:%S", time.localtime(f.acquired_at_s))
-            conf = "" if s.estimate is None else f" · conf {s.estimate.confidence:.2f}"
-            marks.bottom_left = f"latency {lat:.0f} ms{conf}"
             w, lv = view.wl()
-            view.image.image = render_slice(img, T, window=w, level=lv, marks=marks,
-                                            scale=display_scale(int(img.shape[1])))
-            rgb3d = render_slice(img, T, window=w, level=lv, marks=marks, scale=2, annotate=False)
-            self.scene.live_slice(g, rgb3d, T, (int(img.shape[0]), int(img.shape[1])), d.show("live"))
+            if redo_2d:
+                self._render_key[key_name] = key
+                lat = 1000.0 * (f.received_at_s - f.acquired_at_s)
+                marks.title = GROUP_NAMES.get(g, f"group {g}")
+                marks.top_right = time.strftime("%H:%M:%S", time.localtime(f.acquired_at_s))
+                conf = "" if s.estimate is None else f" · conf {s.estimate.confidence:.2f}"
+                marks.bottom_left = f"latency {lat:.0f} ms{conf}"
+                view.image.image = render_slice(img, T, window=w, level=lv, marks=marks,
+                                                scale=display_scale(int(img.shape[1])))
+            if redo_3d:
+                self._render_key[key_name + "/3d"] = key
+                scene_jobs.append(functools.partial(self._live_slice_3d, g, img, T, marks, w, lv, d.show("live")))
 
-    def _refresh_scene(self, s: Snapshot) -> None:
+    def _live_slice_3d(self, group: int, img: np.ndarray, T: np.ndarray, marks: SliceMarks, w: float, lv: float,
+                       visible: bool) -> None:
+        """A live slice at its true pose in 3D, cut to the needle's neighbourhood (target, estimated and
+        kinematic needle): the whole slice is in the 2D view, and in 3D its background would cost frame time."""
+        near = [p for p in (marks.target, marks.entry, marks.tip) if p is not None]
+        if marks.kinematic is not None:
+            near += list(marks.kinematic)
+        img_c, T_c, (rows, cols) = crop_around(img, T, near, margin_mm=self.LIVE_3D_MARGIN_MM,
+                                               min_side_mm=self.LIVE_3D_MIN_SIDE_MM)
+        masks = marks.masks if isinstance(marks.masks, list) else []
+        m3 = dataclasses.replace(marks, masks=[m[rows, cols] for m in masks])
+        rgb = render_slice(img_c, T_c, window=w, level=lv, marks=m3, scale=2, annotate=False)
+        self.scene.live_slice(group, rgb, T_c, (int(img_c.shape[0]), int(img_c.shape[1])), visible)
+
+    def _refresh_scene(self, s: Snapshot, stream: bool) -> bool:
+        """The 3D scene's nodes that changed. What streams (the needles, from joint states and estimates)
+        goes out only when ``stream``; the rest (picks, plan, layers) at once. True if something streamed."""
+        streamed = False
         d = self.display_panel
         sc = self.scene
 
-        def changed(name: str, key: object) -> bool:
-            if self._scene_keys.get(name) == key:
+        def changed(name: str, key: object, stream_value: bool = False) -> bool:
+            """True (and ``key`` recorded) if ``key`` differs from the last one sent. With ``stream_value`` the
+            key is ``(streamed value, *rest)``: a change of the streamed value alone waits for the stream's turn."""
+            old = self._scene_keys.get(name)
+            if old == key:
                 return False
+            nonlocal streamed
+            if isinstance(old, tuple) and isinstance(key, tuple) and old[1:] == key[1:] and stream_value:
+                if not stream:
+                    return False
+                streamed = True
             self._scene_keys[name] = key
             return True
 
@@ -593,14 +667,14 @@ class ConsoleApp:
                 sc.segments("/plan/trajectory", None, (0, 0, 0))
         kin = kinematic_needle(s)
         if changed("kinematic", (s.joints.seq if s.joints else None, s.plan.seq if s.plan else None,
-                                 d.show("kinematic"))):
+                                 d.show("kinematic")), stream_value=True):
             if kin is not None and d.show("kinematic"):
                 hub = kin[0] - 40.0 * (kin[1] - kin[0]) / (np.linalg.norm(kin[1] - kin[0]) or 1.0)
                 sc.needle("/robot/kinematic", hub, kin[1], (60, 200, 255), tip_colour=(60, 200, 255))
             else:
                 sc.needle("/robot/kinematic", None, None, (0, 0, 0))
         est = s.estimate
-        if changed("estimate", (est.seq if est else None, d.show("estimate"))):
+        if changed("estimate", (est.seq if est else None, d.show("estimate")), stream_value=True):
             if est is not None and d.show("estimate"):
                 sc.needle("/live/estimate", np.asarray(est.entry_patient), np.asarray(est.tip_patient), (235, 45, 45),
                           tip_colour=(255, 220, 0), entry_colour=(235, 45, 45))
@@ -612,6 +686,7 @@ class ConsoleApp:
             for g in range(3):
                 sc.set_plane_visible(f"/live/slice{g}", d.show("live"))
                 sc.set_visible(f"/live/slice{g}_frame", d.show("live"))
+        return streamed
 
 
 def _mask_list(masks: Any, shape: tuple[int, ...]) -> list[np.ndarray]:

@@ -91,6 +91,7 @@ def _describe(e: ev.Event) -> tuple[str, str]:
 
 #: Events not written to the on-screen log (too frequent).
 _QUIET = (ev.FrameReceived, ev.NeedleEstimate, ev.JointState, ev.Progress)
+_URGENT = (ev.StateChanged, ev.RequestRefused, ev.Fault, ev.ProcedureEnded)
 
 
 class ConsoleModel:
@@ -125,11 +126,18 @@ class ConsoleModel:
         self._counts: dict[str, int] = {}
         self._pending_notices: list[ev.Event] = []
         self._changed = threading.Event()
+        self._urgent = threading.Event()
 
     @property
     def changed(self) -> threading.Event:
         """Set whenever an event arrives (the refresh thread waits on it)."""
         return self._changed
+
+    @property
+    def urgent(self) -> threading.Event:
+        """Set by what the operator must see at once — a state change, a refusal, a fault, the end — so the
+        refresh thread does not wait for its next turn."""
+        return self._urgent
 
     def on_event(self, e: ev.Event) -> None:
         """Store ``e`` (called from the worker's thread; cheap, never blocks on the UI)."""
@@ -182,6 +190,8 @@ class ConsoleModel:
             if not isinstance(e, _QUIET):
                 text, level = _describe(e)
                 self._log.append(LogLine(e.t_unix_s, e.kind, text, level))
+        if isinstance(e, _URGENT):
+            self._urgent.set()
         self._changed.set()
 
     def take_notices(self) -> list[ev.Event]:

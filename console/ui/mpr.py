@@ -179,3 +179,38 @@ def display_oriented(image: np.ndarray, T_patient_pixel: np.ndarray, masks: list
     Tp = np.eye(4)
     Tp[:3, 0], Tp[:3, 1], Tp[:3, 2], Tp[:3, 3] = col, row, normal, origin
     return np.ascontiguousarray(img), Tp, [np.ascontiguousarray(m) for m in ms]
+
+
+def crop_around(image: np.ndarray, T_patient_pixel: np.ndarray, points: list[np.ndarray], *,
+                margin_mm: float = 30.0, min_side_mm: float = 80.0
+                ) -> tuple[np.ndarray, FloatArray, tuple[slice, slice]]:
+    """The part of a slice around ``points`` (patient mm, projected onto the slice): their bounding box grown
+    by ``margin_mm`` on every side and to at least ``min_side_mm`` a side, within the image. Returns the
+    sub-image, its ``T_patient_pixel`` (same pixels at the same patient positions) and the ``(rows, columns)``
+    slices that cut it (to cut masks alike). With no points the whole slice comes back.
+
+    For the 3D scene: a live slice is mostly background around the needle, and every pixel of it drawn
+    costs frame time in the browser."""
+    img = np.asarray(image)
+    T = np.asarray(T_patient_pixel, dtype=np.float64)
+    h, w = int(img.shape[0]), int(img.shape[1])
+    full = (slice(0, h), slice(0, w))
+    if not points:
+        return img, T.copy(), full
+    col, row = T[:3, 0], T[:3, 1]
+    A = np.column_stack([col, row])
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3) - T[:3, 3]
+    uv = np.linalg.lstsq(A, P.T, rcond=None)[0]  # (2, N): column and row index of each point's projection
+    dc, dr = float(np.linalg.norm(col)), float(np.linalg.norm(row))
+    bounds = []
+    for k, (n, spacing) in enumerate(((w, dc), (h, dr))):
+        lo, hi = float(uv[k].min()) - margin_mm / spacing, float(uv[k].max()) + margin_mm / spacing
+        grow = max(0.0, min_side_mm / spacing - (hi - lo)) / 2
+        lo, hi = max(0, int(np.floor(lo - grow))), min(n, int(np.ceil(hi + grow)) + 1)
+        if hi <= lo:  # the points project outside the image: keep it whole
+            return img, T.copy(), full
+        bounds.append((lo, hi))
+    (c0, c1), (r0, r1) = bounds
+    Tc = T.copy()
+    Tc[:3, 3] = T[:3, 3] + c0 * col + r0 * row
+    return np.ascontiguousarray(img[r0:r1, c0:c1]), Tc, (slice(r0, r1), slice(c0, c1))

@@ -42,7 +42,7 @@ from robot_link import (
 from robot_link.model_config import DEFAULT_ROBOT_CONFIG, RobotModelConfig
 from tracker_core.geometry import FloatArray, SlicePose, invert_transform, transform_points, transform_vectors
 from tracker_core.localization import NeedlePrior
-from tracker_core.scanner import AccessIClient, ImageStream, ScannerError, ScannerFrame, load_licence
+from tracker_core.scanner import AccessIClient, ImageStream, ScannerError, ScannerFrame, ScannerTimeout, load_licence
 from tracker_core.tracking import AxisEvent, EstimateEvent, MissEvent, ThreeSliceTracker, TrackerConfig
 from tracker_core.volume import Volume
 
@@ -87,6 +87,8 @@ class ProcedureConfig:
     """Tracking updates before giving up (ABORTED)."""
     frame_timeout_s: float = 3.0
     """No frame for this long while tracking: the scanner link is treated as lost."""
+    request_poll_s: float = 0.05
+    """While waiting for a frame, how often to look for a waiting operator request (pause, stop)."""
     max_consecutive_misses: int = 15
     max_consecutive_holds: int = 12
     max_retractions: int = 4
@@ -196,6 +198,7 @@ class BiopsyProcedure:
         self._holds = 0
         self._last_estimate_at: float | None = None
         self._tracking_started_at: float | None = None
+        self._frame_wait_since: float | None = None
         self.started_at = time.time()
         self.last_estimate: ev.NeedleEstimate | None = None
         self.outcome: str | None = None
@@ -409,6 +412,7 @@ class BiopsyProcedure:
             links.robot.set_state("MANUAL")  # corrections and insertion steps from here on
         links.scanner.start(links.rt_template)
         links.stream.drain()
+        self._frame_wait_since = None  # the scanner (re)starts now: the frame timeout counts from here
         self._tracking_started_at = self._tracking_started_at or time.time()
         self._motion_end = max(self._motion_end, time.time())
         ctx.set_state(State.TRACKING, "three-slice tracking running" if self.config.closed_loop
@@ -454,7 +458,9 @@ class BiopsyProcedure:
             return True
         if not c.closed_loop:
             return self._open_loop_step(ctx)
-        first = links.stream.get(timeout_s=c.frame_timeout_s)
+        first = self._next_frame(ctx)
+        if first is None:
+            return False  # an operator request waits: the worker handles it, then tracking goes on
         # Real time: if processing fell behind, only the newest frame of each slice group is worth anything.
         frames = [first, *links.stream.drain()]
         latest: dict[int, ScannerFrame] = {}
@@ -463,10 +469,34 @@ class BiopsyProcedure:
         self.n_frames_skipped += len(frames) - len(latest)
         batch = sorted(latest.values(), key=lambda f: f.acquisition_time)
         for frame in batch:
-            if ctx.state is not State.TRACKING:
-                break
+            if ctx.state is not State.TRACKING or ctx.requests_pending():
+                break  # an operator request goes first (the frames left are stale after it)
             self._process_frame(ctx, frame)
         return True
+
+    def _next_frame(self, ctx: WorkerContext) -> ScannerFrame | None:
+        """The next frame, or None as soon as an operator request is waiting (looked at every
+        ``request_poll_s``), so that a pause or stop does not wait for the scanner. The frame timeout counts
+        from when the wait began, across such interruptions (a request does not hide a silent scanner)."""
+        links = self._need_links()
+        c = self.config
+        if self._frame_wait_since is None:
+            self._frame_wait_since = time.monotonic()
+        while True:
+            left = self._frame_wait_since + c.frame_timeout_s - time.monotonic()
+            try:
+                frame = links.stream.get(timeout_s=max(0.0, min(c.request_poll_s, left)))
+            except ScannerTimeout:
+                if left <= c.request_poll_s:
+                    self._frame_wait_since = None
+                    raise ScannerTimeout(f"no image frame within {c.frame_timeout_s:.2f} s (connected: "
+                                         f"{links.stream.connected}, rejected so far: "
+                                         f"{links.stream.stats.rejected_total})") from None
+                if ctx.requests_pending():
+                    return None
+                continue
+            self._frame_wait_since = None
+            return frame
 
     def _process_frame(self, ctx: WorkerContext, frame: ScannerFrame) -> None:
         tracker = self.tracker
@@ -617,6 +647,11 @@ class BiopsyProcedure:
                 self._end_safely(ctx, "tracker", f"{self._holds} consecutive updates unusable: {plan.reason}")
             return
         self._holds = 0
+        if ctx.requests_pending():
+            # An operator request (a pause, a stop) waits: start no motion now. The estimate stays in the
+            # window; after the request the loop decides again on the next one.
+            log.info("correction %s deferred: an operator request waits", plan.decision)
+            return
         if plan.reref_steps is not None and len(self._window) >= c.min_estimates_to_reref:
             links.robot.rereference(plan.reref_steps)
             self.n_corrections += 1
@@ -745,17 +780,25 @@ class BiopsyProcedure:
         self._inserted_mm += depth_mm
 
     def _wait_motion(self, ctx: WorkerContext) -> JointState:
+        """Wait for the commanded motion to end; the joint state is published as it starts (moving) and
+        when it has ended."""
         links = self._need_links()
+        start = links.robot.joint_state
+        if start is not None:
+            self._publish_joints(ctx, start, moving=True)
         js = links.robot.wait_until_idle(timeout_s=self.config.motion_timeout_s)
         self._motion_end = time.time()
+        self._publish_joints(ctx, js, moving=js.moving)
+        return js
+
+    def _publish_joints(self, ctx: WorkerContext, js: JointState, *, moving: bool) -> None:
         guide = tip = None
         q = self.robot_model.from_steps(js.q)
         if self.T_patient_robot is not None:
             guide = transform_points(self.T_patient_robot, self.robot_model.guide_pose(q)[:3, 3]).tolist()
             tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q)).tolist()
-        ctx.publish(ev.JointState(q_steps=list(js.q), moving=js.moving, supply_kPa=js.supply_kPa,
+        ctx.publish(ev.JointState(q_steps=list(js.q), moving=moving, supply_kPa=js.supply_kPa,
                                   needle_entry_patient=guide, needle_tip_patient=tip, insertion_mm=float(q[-1])))
-        return js
 
     def _believed_needle(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(guide tip, unit needle direction, needle tip) in patient mm from the FK of the believed joints."""

@@ -38,6 +38,11 @@ class WorkerContext(Protocol):
 
     def publish(self, event: Event) -> None: ...
 
+    def requests_pending(self) -> bool:
+        """True while an operator request waits to be handled: a background step that is only waiting
+        (for a frame) returns early so that the request — a pause, a stop — is handled at once."""
+        ...
+
 
 class Procedure(Protocol):
     """The behaviour behind the requests (``console.worker.procedure.BiopsyProcedure``)."""
@@ -116,6 +121,9 @@ class ProcedureWorker:
                     self._subscribers.remove(fn)
 
         return unsubscribe
+
+    def requests_pending(self) -> bool:
+        return not self._queue.empty()
 
     # ------------------------------------------------------------------ requests
     def submit(self, request: Request) -> None:

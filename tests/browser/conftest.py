@@ -7,20 +7,15 @@ Screenshots go to ``$NEEDLE_ARTIFACTS/browser`` (default ``<repo>/artifacts/brow
 from __future__ import annotations
 
 import os
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
+from console.browser import CHROMIUM_ARGS, chromium_path
 
-
-def chromium_path() -> str | None:
-    p = os.environ.get("NEEDLE_CHROMIUM", "/usr/bin/chromium")
-    return p if (os.path.exists(p) or shutil.which(p)) else None
+__all__ = ["CHROMIUM_ARGS", "chromium_path", "open_console"]
 
 
 @pytest.fixture(scope="session")

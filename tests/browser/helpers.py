@@ -7,6 +7,10 @@ from typing import Any
 
 import numpy as np
 
+from console.browser import timed_click
+
+__all__ = ["canvas_box", "click_button", "look_at", "screen_point", "timed_click", "wait_state"]
+
 
 def wait_state(page: Any, state: str, timeout_s: float = 60.0) -> None:
     page.locator(f"#worker-state[data-state='{state}']").wait_for(timeout=timeout_s * 1000)
@@ -59,33 +63,3 @@ def screen_point(app: Any, page: Any, p_patient: np.ndarray, timeout_s: float = 
     x = 0.5 + 0.5 * pc[0] / (pc[2] * t * aspect)
     y = 0.5 + 0.5 * pc[1] / (pc[2] * t)
     return box["x"] + x * box["width"], box["y"] + y * box["height"]
-
-
-_TIMED_CLICK_JS = """([name, selectors]) => new Promise((resolve, reject) => {
-  const button = [...document.querySelectorAll('button')].find(b => b.innerText.trim() === name && !b.disabled);
-  if (!button) { reject(new Error('no enabled button ' + name)); return; }
-  const t0 = Date.now();
-  const out = {};
-  const done = () => {
-    for (const sel of selectors) {
-      if (out[sel] !== undefined) continue;
-      const el = document.querySelector(sel);
-      if (!el) continue;
-      const ts = el.getAttribute('data-t-server');
-      out[sel] = {total_ms: Date.now() - t0, to_server_ms: ts === null ? null : parseFloat(ts) - t0};
-    }
-    if (Object.keys(out).length === selectors.length) { obs.disconnect(); resolve(out); }
-  };
-  const obs = new MutationObserver(done);
-  obs.observe(document.body, {subtree: true, childList: true, attributes: true, characterData: true});
-  button.click();
-  setTimeout(() => { obs.disconnect(); reject(new Error('timeout waiting for ' + selectors)); }, 30000);
-})"""
-
-
-def timed_click(page: Any, name: str, *selectors: str) -> dict[str, dict[str, float | None]]:
-    """Click button ``name`` inside the page; per selector, ``total_ms`` until it matches (browser clock, so
-    Playwright's own overhead is not counted) and, when the element carries ``data-t-server`` (the server's
-    unix ms at the click; same machine, same clock), ``to_server_ms`` from the click to the server."""
-    out: dict[str, dict[str, float | None]] = page.evaluate(_TIMED_CLICK_JS, [name, list(selectors)])
-    return out

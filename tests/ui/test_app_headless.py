@@ -102,3 +102,48 @@ def test_viewer_requests_are_not_sent(app: tuple[ConsoleApp, ProcedureWorker, Pr
     assert viewer.notes and viewer.notes[0][0] == "View only" and "browser 7 has control" in viewer.notes[0][1]
     a.emergency(viewer)  # type: ignore[arg-type]  # EMERGENCY is for everyone
     assert worker.state is State.EMERGENCY
+
+
+def test_tracking_streams_the_3d_scene_at_its_own_rate() -> None:
+    """While tracking, the 2D live views follow every frame but the 3D scene's live slices go out at ≤
+    ``scene_stream_hz``, cut to the needle's neighbourhood; the pre-op planes
+    and the skin surface are hidden when tracking starts."""
+    double = ProcedureDouble(seed=2)
+    worker = ProcedureWorker(double, synchronous=True)
+    a = ConsoleApp(worker, refresh_hz=50.0, scene_stream_hz=1e-4).start()
+    sent_3d: list[tuple[int, tuple[int, int]]] = []
+    real_live_slice = a.scene.live_slice
+
+    def counting_live_slice(group: int, rgb: np.ndarray, T: np.ndarray, shape: tuple[int, int], vis: bool) -> None:
+        sent_3d.append((group, shape))
+        real_live_slice(group, rgb, T, shape, vis)
+
+    a.scene.live_slice = counting_live_slice  # type: ignore[method-assign]
+    try:
+        for _ in range(3):
+            a.next_step(None)
+        a.refresh()
+        a.selection.set_target(double.lesion_center)
+        for _ in range(5):  # SetTarget, Plan, Move, InitialInsert, StartTracking
+            a.next_step(None)
+        assert worker.state is State.TRACKING
+        images_2d = set()
+        for _ in range(12):
+            worker.step()
+            a.refresh()
+            images_2d.add(np.asarray(a.slices.views["live2"].image.image).tobytes())
+        assert len(images_2d) >= 4  # the 2D refined view changed with the frames
+        assert sent_3d == []  # ... while the 3D scene's turn (once per 10^4 s, used before tracking) did not come
+        a.scene_stream_period_s = 0.0  # now every refresh is the stream's turn
+        a.refresh()
+        groups = sorted(g for g, _ in sent_3d)
+        assert groups and groups == sorted(set(groups)), sent_3d  # each live slice once
+        snap = a.model.snapshot()
+        for g, shape in sent_3d:
+            full = np.asarray(snap.frames[g].image).shape
+            assert shape[0] * shape[1] < full[0] * full[1], (g, shape, full)  # cut to the needle, not whole
+        assert not a.display_panel.show("preop") and not a.display_panel.show("body")
+        assert a.display_panel.show("live") and a.display_panel.show("lesion")
+    finally:
+        a.stop()
+        worker.stop()

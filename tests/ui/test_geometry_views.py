@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from console.ui.mpr import crop_to_tissue, extract_plane, intensity_window, n_slices, slice_index_of
+from console.ui.mpr import crop_around, crop_to_tissue, extract_plane, intensity_window, n_slices, slice_index_of
 from console.ui.overlays import SliceMarks, letters_for, orientation_letters, render_slice, window_level
 from console.ui.picking import plane_placement, ray_hits_plane
 from tracker_core.geometry import rotation_from_quat_wxyz, transform_points
@@ -144,3 +144,32 @@ def test_near_sagittal_live_slice_reads_like_a_sagittal_view() -> None:
     T = pose.T_patient_pixel((6, 8), (1.0, 1.0))
     _, T2, _ = display_oriented(np.zeros((6, 8)), T, [])
     assert orientation_letters(T2) == {"left": "A", "right": "P", "top": "H", "bottom": "F"}
+
+
+def test_crop_around_keeps_pixels_at_their_patient_positions() -> None:
+    rng = np.random.default_rng(4)
+    R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = 1.5 * R[:, 0], 1.2 * R[:, 1], R[:, 2]
+    T[:3, 3] = [10.0, -20.0, 5.0]
+    img = rng.normal(size=(160, 200))
+
+    def at(Tm: np.ndarray, u: float, v: float) -> np.ndarray:  # pixel (column u, row v) → patient mm
+        return Tm[:3, 3] + u * Tm[:3, 0] + v * Tm[:3, 1]
+
+    a, b = at(T, 60, 50), at(T, 90, 70) + 3.0 * R[:, 2]  # the second 3 mm off the plane
+    sub, Tc, (rows, cols) = crop_around(img, T, [a, b], margin_mm=12.0, min_side_mm=20.0)
+    assert np.array_equal(sub, img[rows, cols])
+    for u, v in ((0, 0), (7, 3), (sub.shape[1] - 1, sub.shape[0] - 1)):  # same pixel, same patient point
+        assert np.allclose(at(Tc, u, v), at(T, u + cols.start, v + rows.start))
+    # both points inside, with the margin on each side (12 mm = 8 columns, 10 rows)
+    assert cols.start <= 60 - 8 and cols.stop >= 90 + 8 and rows.start <= 50 - 10 and rows.stop >= 70 + 10
+    assert sub.shape[1] < img.shape[1] and sub.shape[0] < img.shape[0]
+    # one point: grown to the minimum side (80 mm = 54 columns, 67 rows) and clipped at the image's edge
+    sub1, _, (_, c1) = crop_around(img, T, [at(T, 2, 80)], margin_mm=5.0, min_side_mm=80.0)
+    assert c1.start == 0 and sub1.shape[1] >= 80 / 1.5 / 2 and sub1.shape[0] >= 80 / 1.2
+    # nothing to keep: the whole slice
+    whole, Tw, _ = crop_around(img, T, [])
+    assert whole.shape == img.shape and np.allclose(Tw, T)
+    far, _, _ = crop_around(img, T, [at(T, -500, -500)], margin_mm=5.0, min_side_mm=10.0)
+    assert far.shape == img.shape

@@ -1,0 +1,177 @@
+"""``needle-console bench ui-response``: how fast the console in a real browser reacts to a button while the
+real procedure tracks on the simulated suite (issue 8: button to reaction under 200 ms while tracking).
+
+The console is built as ``serve`` builds it (the simulated suite in its own process, reached over Access-i
+and OpenIGTLink), the pre-op steps are sent to the worker directly, and once tracking runs a headless
+chromium (Playwright, software WebGL) clicks **Pause** and **Resume tracking** ``clicks`` times at random
+moments. Per click, on the browser's clock (a MutationObserver, so the DOM change, not its paint):
+
+* ``ack_ms`` — until the acknowledgement ("Pause requested …") is in the page;
+* ``state_ms`` — until the state badge shows the new state (PAUSED / TRACKING);
+* ``to_server_ms`` — until the server's click callback ran;
+* ``worker_ms`` — from the server's callback to the worker's state change (a robot motion under way is
+  finished first: ``robot_moving`` says whether one was).
+
+KEY=VALUE extras: ``clicks`` (24; 4 with ``--quick``), ``scene_hz`` (the console's ``scene_stream_hz``),
+``width`` / ``height`` (1600 × 1000), ``settle_ms`` (6000: the page settles after tracking starts before the
+first click), ``scenario`` (a scenario file). Needs Playwright and chromium (as the
+browser tests do); says so if either is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from console.bench.procedure_runs import extra_options
+from console.browser import CHROMIUM_ARGS, chromium_path, timed_click
+from console.headless import guided_requests
+from console.scenario import load_scenario
+from console.worker import ProcedureWorker, State
+from console.worker import events as ev
+
+from .app import ConsoleApp
+
+_ACK = "#ui-ack[data-ack='{}']"
+_STATE = "#worker-state[data-state='{}']"
+
+
+class _Watch:
+    """Worker subscriber: state changes with their time, and whether the robot is moving."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.changes: list[tuple[str, float]] = []
+        self.moving = False
+        self.estimates = 0
+
+    def __call__(self, e: ev.Event) -> None:
+        with self.lock:
+            if isinstance(e, ev.StateChanged):
+                self.changes.append((e.new, e.t_unix_s))
+            elif isinstance(e, ev.JointState):
+                self.moving = bool(e.moving)
+            elif isinstance(e, ev.NeedleEstimate):
+                self.estimates += 1
+
+    def change_after(self, state: str, t_unix_s: float) -> float | None:
+        with self.lock:
+            return next((t for s, t in self.changes if s == state and t >= t_unix_s), None)
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    a = np.asarray([v for v in values if v is not None], dtype=np.float64)
+    if a.size == 0:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def _wait(pred: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"bench ui-response: {what} not within {timeout_s:.0f} s")
+        time.sleep(0.05)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    ex = extra_options(args)
+    quick = bool(getattr(args, "quick", False))
+    clicks = int(ex.get("clicks", 4 if quick else 24))
+    scene_hz = float(ex.get("scene_hz", 1.0))
+    vw, vh = int(ex.get("width", 1600)), int(ex.get("height", 1000))
+    exe = chromium_path()
+    if exe is None:
+        raise SystemExit("bench ui-response: chromium not found (apt-get install chromium, or set NEEDLE_CHROMIUM)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ModuleNotFoundError:
+        raise SystemExit("bench ui-response: the playwright package is not installed (pip install playwright; "
+                         "do not run 'playwright install': Debian's chromium is used)") from None
+    from console.commands.serve import build_procedure
+
+    rng = random.Random(int(getattr(args, "seed", 0)))
+    scenario = load_scenario(ex.get("scenario"))
+    ns = argparse.Namespace(scanner="sim", robot="sim", scanner_ca=None, scanner_insecure=False, licence=None,
+                            scenario=ex.get("scenario"), segmenter=None)
+    procedure, release = build_procedure(ns)
+    watch = _Watch()
+    worker = ProcedureWorker(procedure)
+    worker.subscribe(watch)
+    worker.start()
+    app = ConsoleApp(worker, scene_stream_hz=scene_hz).start()
+    trials: list[dict[str, Any]] = []
+    ended_early = ""
+    try:
+        for req in guided_requests(scenario):
+            worker.submit(req)
+            if not worker.wait_until_idle(180):
+                raise RuntimeError(f"bench ui-response: {req.kind} did not finish")
+            if worker.state in (State.ABORTED, State.EMERGENCY):
+                raise RuntimeError(f"bench ui-response: the procedure ended at {req.kind}: {worker.state.value}")
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+            try:
+                page = browser.new_page(viewport={"width": vw, "height": vh})
+                page.goto(app.url)
+                page.locator("#worker-state").wait_for(timeout=90_000)
+                page.get_by_role("tab", name="Live", exact=True).first.click()
+                page.get_by_role("tab", name="Live slices", exact=True).first.click()
+                _wait(lambda: watch.estimates >= 2, 120, "two needle estimates")
+                # the page's first frames of the tracking scene (software WebGL compiles its shaders then)
+                # take seconds: an operator has used the page for minutes before pausing
+                page.wait_for_timeout(float(ex.get("settle_ms", 6000)))
+                for i in range(clicks):
+                    kind = "pause" if i % 2 == 0 else "resume"
+                    if worker.state is not (State.TRACKING if kind == "pause" else State.PAUSED):
+                        ended_early = worker.state.value
+                        break
+                    label, new = ("Pause", "paused") if kind == "pause" else ("Resume tracking", "tracking")
+                    moving = watch.moving
+                    sel_ack = _ACK.format(label)
+                    # the procedure may end (target reached) between the check above and the click
+                    sel_state = ",".join(_STATE.format(st) for st in (new, "target_reached", "aborted"))
+                    r = timed_click(page, label, sel_ack, sel_state)
+                    if worker.state.is_terminal:
+                        ended_early = worker.state.value
+                        break
+                    t_server = r[sel_ack]["to_server_ms"]
+                    t_click = r[sel_ack]["t_click_unix_ms"]
+                    t_change = watch.change_after(new, (t_click or 0.0) / 1000.0)
+                    trials.append({"click": kind, "ack_ms": r[sel_ack]["total_ms"],
+                                   "state_ms": r[sel_state]["total_ms"], "to_server_ms": t_server,
+                                   "robot_moving": moving,
+                                   "worker_ms": None if t_change is None or t_click is None or t_server is None
+                                   else 1000.0 * t_change - (t_click + t_server)})
+                    if kind == "pause":
+                        page.wait_for_timeout(rng.uniform(400, 900))
+                    else:
+                        page.wait_for_timeout(rng.uniform(1200, 3000))  # let tracking run (and move) again
+            finally:
+                browser.close()
+    finally:
+        app.stop()
+        worker.stop()
+        release()
+    summary: dict[str, Any] = {"clicks": len(trials), "scene_stream_hz": scene_hz,
+                               "viewport_px": f"{vw}x{vh}"}
+    for kind in ("pause", "resume"):
+        rows = [t for t in trials if t["click"] == kind]
+        for key in ("ack_ms", "state_ms", "to_server_ms", "worker_ms"):
+            for stat, v in _stats([t[key] for t in rows]).items():
+                summary[f"{kind}_{key.removesuffix('_ms')}_ms_{stat}"] = v
+    acks = [t["ack_ms"] for t in trials]
+    summary["ack_under_200ms_fraction"] = float(np.mean([a < 200 for a in acks])) if acks else None
+    still = [t["state_ms"] for t in trials if t["click"] == "pause" and not t["robot_moving"]]
+    summary["pause_state_robot_still_ms_median"] = _stats(still)["median"]
+    summary["pause_clicks_robot_moving"] = sum(1 for t in trials if t["click"] == "pause" and t["robot_moving"])
+    if ended_early:
+        summary["procedure_ended_before_all_clicks"] = ended_early
+    return {"trials": trials, "summary": summary,
+            "note": "browser clock, DOM change seen by a MutationObserver (not its paint); headless chromium with "
+                    "software WebGL (SwiftShader) on the same cores as the console, the tracker and the simulator"}
