@@ -12,6 +12,9 @@ moments. Per click, on the browser's clock (a MutationObserver, so the DOM chang
 * ``worker_ms`` — from the server's callback to the worker's state change (a robot motion under way is
   finished first: ``robot_moving`` says whether one was).
 
+Last, **EMERGENCY STOP** is clicked once (the procedure running, or just ended) (``emergency_state_ms``: until the
+badge shows EMERGENCY; ``emergency_click_to_worker_ms``: from the click to the worker's state change).
+
 KEY=VALUE extras: ``clicks`` (24; 4 with ``--quick``), ``scene_hz`` (the console's ``scene_stream_hz``),
 ``width`` / ``height`` (1600 × 1000), ``settle_ms`` (6000: the page settles after tracking starts before the
 first click), ``scenario`` (a scenario file). Needs Playwright and chromium (as the
@@ -106,6 +109,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     worker.start()
     app = ConsoleApp(worker, scene_stream_hz=scene_hz).start()
     trials: list[dict[str, Any]] = []
+    emergency: dict[str, Any] | None = None
     ended_early = ""
     try:
         for req in guided_requests(scenario):
@@ -152,6 +156,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                         page.wait_for_timeout(rng.uniform(400, 900))
                     else:
                         page.wait_for_timeout(rng.uniform(1200, 3000))  # let tracking run (and move) again
+                if worker.state is not State.EMERGENCY:  # last, EMERGENCY STOP (reachable in every state)
+                    sel = _STATE.format("emergency")
+                    moving = watch.moving
+                    r = timed_click(page, "EMERGENCY STOP", sel)
+                    t0 = r[sel]["t_click_unix_ms"] or 0.0
+                    t_em = watch.change_after("emergency", t0 / 1000.0)
+                    emergency = {"click": "emergency", "ack_ms": None, "state_ms": r[sel]["total_ms"],
+                                 "to_server_ms": None, "robot_moving": moving,
+                                 "worker_ms": None if t_em is None else 1000.0 * t_em - t0}
             finally:
                 browser.close()
     finally:
@@ -172,6 +185,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     summary["pause_clicks_robot_moving"] = sum(1 for t in trials if t["click"] == "pause" and t["robot_moving"])
     if ended_early:
         summary["procedure_ended_before_all_clicks"] = ended_early
+    if emergency is not None:
+        trials.append(emergency)
+        summary["emergency_state_ms"] = emergency["state_ms"]
+        summary["emergency_click_to_worker_ms"] = emergency["worker_ms"]
     return {"trials": trials, "summary": summary,
             "note": "browser clock, DOM change seen by a MutationObserver (not its paint); headless chromium with "
                     "software WebGL (SwiftShader) on the same cores as the console, the tracker and the simulator"}

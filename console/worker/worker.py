@@ -39,8 +39,9 @@ class WorkerContext(Protocol):
     def publish(self, event: Event) -> None: ...
 
     def requests_pending(self) -> bool:
-        """True while an operator request waits to be handled: a background step that is only waiting
-        (for a frame) returns early so that the request — a pause, a stop — is handled at once."""
+        """True while an operator request (or an EMERGENCY already sent to the robot) waits to be handled: a
+        background step that is only waiting (for a frame) returns early, and starts no motion, so that the
+        request — a pause, a stop — is handled at once."""
         ...
 
 
@@ -123,7 +124,9 @@ class ProcedureWorker:
         return unsubscribe
 
     def requests_pending(self) -> bool:
-        return not self._queue.empty()
+        with self._state_lock:
+            emergency = self._emergency_pending is not None
+        return emergency or not self._queue.empty()
 
     # ------------------------------------------------------------------ requests
     def submit(self, request: Request) -> None:
