@@ -436,6 +436,9 @@ class ConsoleApp:
         # The 2D side first, flushed on its own: viser's page applies a batch of GUI-only messages at once,
         # but one that also touches the 3D scene waits for the next rendered frame (seconds with software GL).
         self._notices()
+        if s.volume is not None and s.volume_version != self._volume_version:
+            self._volume_version = s.volume_version
+            self._new_volume(s)  # (once per volume: its camera and surfaces go out with the 2D side)
         for p in self._panels:
             p.update(s)
         self.display_panel.update_measure()
@@ -456,9 +459,6 @@ class ConsoleApp:
                 set_value(self.display_panel.layers[layer], False)
             if s.target is not None:  # and bring the needle's neighbourhood into view
                 self.scene.frame_volume(np.asarray(s.target.target_patient, dtype=np.float64), 220.0)
-        if s.volume is not None and s.volume_version != self._volume_version:
-            self._volume_version = s.volume_version
-            self._new_volume(s)
         streamed = self._refresh_scene(s, stream)
         for job in scene_jobs + live_jobs:
             job()

@@ -199,6 +199,8 @@ class BiopsyProcedure:
         self._last_estimate_at: float | None = None
         self._tracking_started_at: float | None = None
         self._frame_wait_since: float | None = None
+        self._frame_wait_accepted = 0
+        """The stream's accepted-frame count when the current wait for a frame began."""
         self.started_at = time.time()
         self.last_estimate: ev.NeedleEstimate | None = None
         self.outcome: str | None = None
@@ -477,11 +479,15 @@ class BiopsyProcedure:
     def _next_frame(self, ctx: WorkerContext) -> ScannerFrame | None:
         """The next frame, or None as soon as an operator request is waiting (looked at every
         ``request_poll_s``), so that a pause or stop does not wait for the scanner. The frame timeout counts
-        from when the wait began, across such interruptions (a request does not hide a silent scanner)."""
+        from when the wait began, across such interruptions as long as no frame arrived in between (a request
+        does not hide a silent scanner)."""
         links = self._need_links()
         c = self.config
-        if self._frame_wait_since is None:
-            self._frame_wait_since = time.monotonic()
+        accepted = links.stream.stats.accepted
+        if self._frame_wait_since is None or accepted != self._frame_wait_accepted:
+            # a new wait, or frames arrived since the last one was interrupted (a request that moved the robot
+            # had them drained): the scanner is not silent, count afresh
+            self._frame_wait_since, self._frame_wait_accepted = time.monotonic(), accepted
         while True:
             left = self._frame_wait_since + c.frame_timeout_s - time.monotonic()
             try:

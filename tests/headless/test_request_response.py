@@ -133,3 +133,37 @@ def test_no_motion_starts_once_a_pause_is_waiting(classical_segmenter):
     finally:
         w.stop()
         suite.stop()
+
+
+def test_a_long_motion_requested_while_waiting_is_not_a_silent_scanner(classical_segmenter):
+    # A retraction requested while the loop waits for a frame takes longer (10 mm = 40 steps of the insertion
+    # stepper at 10 Hz: 4 s) than the frame timeout (2 s). The scanner went on delivering during the motion
+    # (those frames are discarded), so the wait that resumes afterwards must not count it as scanner silence.
+    sc = Scenario(seed=5, step_rate_loaded_hz=10.0, step_rate_unloaded_hz=200.0, slice_period_s=1.0,
+                  volume_duration_s=1.0)
+    suite = suite_for_scenario(sc).start()
+    w = _threaded_worker(sc, suite, classical_segmenter, frame_timeout_s=2.0)
+    frames_after: list[float] = []
+    inserted = threading.Event()
+
+    def record(e: ev.Event) -> None:
+        if isinstance(e, ev.JointState) and not e.moving and inserted.is_set():
+            frames_after.clear()
+        elif isinstance(e, ev.FrameReceived) and inserted.is_set():
+            frames_after.append(e.received_at_s)
+
+    w.subscribe(record)
+    try:
+        _to_tracking(w, sc)
+        time.sleep(1.3)  # mostly waiting for the next 1 s slice
+        inserted.set()
+        w.submit(rq.Retract(depth_mm=10.0))
+        assert w.wait_until_idle(60)
+        deadline = time.monotonic() + 30
+        while len(frames_after) < 2 and w.state is State.TRACKING and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert w.state is State.TRACKING, (w.state, w.procedure.outcome)
+        assert len(frames_after) >= 2  # tracking goes on with frames after the motion
+    finally:
+        w.stop()
+        suite.stop()
