@@ -24,9 +24,11 @@ browser tests do); says so if either is missing.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import random
 import threading
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -82,12 +84,13 @@ def _wait(pred: Any, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
-    ex = extra_options(args)
-    quick = bool(getattr(args, "quick", False))
-    clicks = int(ex.get("clicks", 4 if quick else 24))
-    scene_hz = float(ex.get("scene_hz", 1.0))
-    vw, vh = int(ex.get("width", 1600)), int(ex.get("height", 1000))
+@contextlib.contextmanager
+def _chromium(browser: Any) -> Iterator[Any]:
+    """``browser`` if one is given (a test's Playwright browser: one sync Playwright per process), else Debian's
+    chromium launched for the bench (and closed after)."""
+    if browser is not None:
+        yield browser
+        return
     exe = chromium_path()
     if exe is None:
         raise SystemExit("bench ui-response: chromium not found (apt-get install chromium, or set NEEDLE_CHROMIUM)")
@@ -96,6 +99,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     except ModuleNotFoundError:
         raise SystemExit("bench ui-response: the playwright package is not installed (pip install playwright; "
                          "do not run 'playwright install': Debian's chromium is used)") from None
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
+    """The bench; ``browser``: a Playwright browser to use instead of launching chromium."""
+    ex = extra_options(args)
+    quick = bool(getattr(args, "quick", False))
+    clicks = int(ex.get("clicks", 4 if quick else 24))
+    scene_hz = float(ex.get("scene_hz", 1.0))
+    vw, vh = int(ex.get("width", 1600)), int(ex.get("height", 1000))
+    if browser is None and chromium_path() is None:  # before starting anything
+        raise SystemExit("bench ui-response: chromium not found (apt-get install chromium, or set NEEDLE_CHROMIUM)")
     from console.commands.serve import build_procedure
 
     rng = random.Random(int(getattr(args, "seed", 0)))
@@ -118,10 +138,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 raise RuntimeError(f"bench ui-response: {req.kind} did not finish")
             if worker.state in (State.ABORTED, State.EMERGENCY):
                 raise RuntimeError(f"bench ui-response: the procedure ended at {req.kind}: {worker.state.value}")
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+        with _chromium(browser) as chromium:
+            page = chromium.new_page(viewport={"width": vw, "height": vh})
             try:
-                page = browser.new_page(viewport={"width": vw, "height": vh})
                 page.goto(app.url)
                 page.locator("#worker-state").wait_for(timeout=90_000)
                 page.get_by_role("tab", name="Live", exact=True).first.click()
@@ -166,7 +185,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                  "to_server_ms": None, "robot_moving": moving,
                                  "worker_ms": None if t_em is None else 1000.0 * t_em - t0}
             finally:
-                browser.close()
+                page.close()
     finally:
         app.stop()
         worker.stop()

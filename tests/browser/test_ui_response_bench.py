@@ -5,20 +5,17 @@ asserted: the numbers are for docs/benchmarks.md)."""
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 import pytest
-
-from console.browser import chromium_path
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(400)]
 
 
-def test_ui_response_bench_quick_run() -> None:
-    if chromium_path() is None:
-        pytest.skip("chromium not found")
+def test_ui_response_bench_quick_run(browser: Any) -> None:
     from console.ui.response_bench import run
 
-    report = run(argparse.Namespace(quick=True, seed=0, extra=["clicks=2", "settle_ms=500"]))
+    report = run(argparse.Namespace(quick=True, seed=0, extra=["clicks=2", "settle_ms=500"]), browser=browser)
     kinds = [t["click"] for t in report["trials"]]
     assert kinds[:2] == ["pause", "resume"] and kinds[-1] == "emergency", kinds
     for t in report["trials"]:
