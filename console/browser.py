@@ -7,8 +7,10 @@ No viser here; nothing in the console's runtime path imports this module.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+from collections.abc import Iterator
 from typing import Any
 
 CHROMIUM_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -19,6 +21,30 @@ def chromium_path() -> str | None:
     """Debian's chromium (``NEEDLE_CHROMIUM`` overrides), or None if it is not installed."""
     p = os.environ.get("NEEDLE_CHROMIUM", "/usr/bin/chromium")
     return p if (os.path.exists(p) or shutil.which(p)) else None
+
+
+class BrowserMissingError(RuntimeError):
+    """Chromium or the playwright package is not installed."""
+
+
+@contextlib.contextmanager
+def launched_chromium() -> Iterator[Any]:
+    """Debian's chromium, headless, under Playwright's sync API (one per process), closed on exit;
+    :class:`BrowserMissingError` names what is not installed."""
+    exe = chromium_path()
+    if exe is None:
+        raise BrowserMissingError("chromium not found (apt-get install chromium, or set NEEDLE_CHROMIUM)")
+    try:
+        from playwright.sync_api import sync_playwright
+    except ModuleNotFoundError:
+        raise BrowserMissingError("the playwright package is not installed (pip install playwright; do not run "
+                             "'playwright install': Debian's chromium is used)") from None
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
 
 
 _TIMED_CLICK_JS = """([name, selectors]) => new Promise((resolve, reject) => {

@@ -39,7 +39,8 @@ class SimSuiteProcess:
     def start(self) -> SimSuiteProcess:
         ports = [_free_port() for _ in range(3)]
         cmd = [sys.executable, "-m", "console.cli", "sim", "world", "--scanner-port", str(ports[0]),
-               "--ws-port", str(ports[1]), "--robot-port", str(ports[2]), "--cert-out", str(self.cert_path)]
+               "--ws-port", str(ports[1]), "--robot-port", str(ports[2]), "--cert-out", str(self.cert_path),
+               "--parent-pid", str(os.getpid())]
         if self.scenario is not None:
             cmd += ["--scenario", str(self.scenario)]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,

@@ -8,6 +8,7 @@ self-signed certificate to --cert-out so that any client can verify TLS, and pri
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,6 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="mrsim (physics, default) or reslice (static volume)")
     p.add_argument("--slice-period", type=float, default=None, help="seconds per 2D slice (default 0.289)")
     p.add_argument("--run-for", type=float, default=None, help=argparse.SUPPRESS)  # tests: stop after N s
+    p.add_argument("--parent-pid", type=int, default=None,
+                   help="exit when this process (the console that started the suite) is gone")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -64,6 +67,8 @@ def main(args: argparse.Namespace) -> int:
         deadline = None if args.run_for is None else time.monotonic() + args.run_for
         while deadline is None or time.monotonic() < deadline:
             time.sleep(0.2)
+            if args.parent_pid is not None and os.getppid() != args.parent_pid:
+                break  # the console that started us is gone (we were re-parented): do not linger on its ports
     except KeyboardInterrupt:
         pass
     finally:

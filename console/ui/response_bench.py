@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from console.bench.procedure_runs import extra_options
-from console.browser import CHROMIUM_ARGS, chromium_path, timed_click
+from console.browser import BrowserMissingError, chromium_path, launched_chromium, timed_click
 from console.headless import guided_requests
 from console.scenario import load_scenario
 from console.worker import ProcedureWorker, State
@@ -91,20 +91,11 @@ def _chromium(browser: Any) -> Iterator[Any]:
     if browser is not None:
         yield browser
         return
-    exe = chromium_path()
-    if exe is None:
-        raise SystemExit("bench ui-response: chromium not found (apt-get install chromium, or set NEEDLE_CHROMIUM)")
     try:
-        from playwright.sync_api import sync_playwright
-    except ModuleNotFoundError:
-        raise SystemExit("bench ui-response: the playwright package is not installed (pip install playwright; "
-                         "do not run 'playwright install': Debian's chromium is used)") from None
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
-        try:
+        with launched_chromium() as b:
             yield b
-        finally:
-            b.close()
+    except BrowserMissingError as exc:
+        raise SystemExit(f"bench ui-response: {exc}") from None
 
 
 def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
@@ -204,6 +195,7 @@ def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
     summary["pause_clicks_robot_moving"] = sum(1 for t in trials if t["click"] == "pause" and t["robot_moving"])
     if ended_early:
         summary["procedure_ended_before_all_clicks"] = ended_early
+    summary["procedure_outcome"] = getattr(procedure, "outcome", None)
     if emergency is not None:
         trials.append(emergency)
         summary["emergency_state_ms"] = emergency["state_ms"]

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from console.browser import CHROMIUM_ARGS, chromium_path
+from console.browser import CHROMIUM_ARGS, chromium_path, launched_chromium
 
 __all__ = ["CHROMIUM_ARGS", "chromium_path", "open_console"]
 
@@ -28,17 +28,10 @@ def artifacts() -> Path:
 
 @pytest.fixture(scope="session")
 def browser() -> Iterator[Any]:
-    exe = chromium_path()
-    if exe is None:
+    if chromium_path() is None:
         pytest.skip("chromium not found (install Debian's chromium or set NEEDLE_CHROMIUM)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(executable_path=exe, args=CHROMIUM_ARGS, headless=True)
-        try:
-            yield b
-        finally:
-            b.close()
+    with launched_chromium() as b:
+        yield b
 
 
 def open_console(browser: Any, url: str, width: int = 1600, height: int = 1000) -> Any:

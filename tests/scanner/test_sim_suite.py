@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -91,6 +92,34 @@ def test_sim_world_command_serves_and_writes_its_certificate(tmp_path: Path) -> 
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def test_sim_world_exits_when_the_console_that_started_it_dies(tmp_path: Path) -> None:
+    # A "console" process starts the suite with --parent-pid (as SimSuiteProcess does), prints the suite's pid
+    # and dies without stopping it; the orphaned suite must not linger on its ports (--run-for bounds it).
+    starter = (
+        "import subprocess, sys, os\n"
+        "p = subprocess.Popen([sys.executable, '-m', 'console.cli', 'sim', 'world', '--scanner-port', '0',"
+        " '--ws-port', '0', '--robot-port', '0', '--renderer', 'reslice', '--no-robot', '--run-for', '60',"
+        " '--parent-pid', str(os.getpid())], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)\n"
+        "print(p.stdout.readline().strip() and p.pid, flush=True)\n"
+        "os._exit(0)\n")
+    out = subprocess.run([sys.executable, "-c", starter], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    pid = int(out.stdout.strip())
+    deadline = time.monotonic() + 20
+    alive = True
+    while alive and time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+            time.sleep(0.1)
+        except ProcessLookupError:
+            alive = False
+        else:  # a zombie (exited, not reaped by its new parent) counts as gone
+            stat = Path(f"/proc/{pid}/stat")
+            alive = not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
+    if alive:
+        os.kill(pid, 9)
+    assert not alive, "the suite outlived the console that started it"
 
 
 def test_frames_are_rendered_with_the_robots_real_needle(tmp_path: Path) -> None:
