@@ -72,6 +72,7 @@ class TrackingPanel:
                 self.ack.content = (f"<div id='ui-ack' data-ack='{esc(button.label)}' data-t-server='{t_ms:.1f}' "
                                     f"style='font-size:11px;color:#8b949e'>{esc(button.label)} requested "
                                     f"{_clock(time.time())}{wait}</div>")
+                self.ctx.server.flush()  # out now, not at the end of viser's 1/60 s message window
         return cb
 
     def update(self, s: Snapshot) -> None:

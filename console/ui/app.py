@@ -15,6 +15,7 @@ patient frame (LPS mm, see :mod:`console.ui.scene`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import logging
@@ -314,6 +315,8 @@ class ConsoleApp:
         who = "server" if client is None else f"browser {client.client_id}"
         self.worker.emergency(f"operator EMERGENCY ({who})")
         self.notify(None, "EMERGENCY STOP", f"All motion stopped by {who}.", "red")
+        if self.server is not None:
+            self.server.flush()
 
     def notify(self, client: viser.ClientHandle | None, title: str, body: str, colour: str = "blue") -> None:
         if self.server is None:
@@ -442,26 +445,32 @@ class ConsoleApp:
         for p in self._panels:
             p.update(s)
         self.display_panel.update_measure()
-        scene_jobs: list[Callable[[], None]] = []
+        scene_jobs: list[Callable[[], Callable[[], None]]] = []
         self._refresh_preop_views(s, scene_jobs)
-        live_jobs: list[Callable[[], None]] = []
+        live_jobs: list[Callable[[], Callable[[], None]]] = []
         self._refresh_live_views(s, live_jobs, stream)
         if self.server is not None:
             self.server.flush()
-            time.sleep(0.01)  # let viser's event loop send that window before the 3D messages below queue up
-        # Then the 3D scene.
-        if s.state is State.TRACKING and not self._tracking_layout:
-            # Once tracking runs, the live slices at their true pose matter more than the pre-op planes (which
-            # would hide them) and the skin surface (the most expensive thing to draw, over the whole view);
-            # the operator can show them again under View → Layers.
-            self._tracking_layout = True
-            for layer in self.TRACKING_HIDES:
-                set_value(self.display_panel.layers[layer], False)
-            if s.target is not None:  # and bring the needle's neighbourhood into view
-                self.scene.frame_volume(np.asarray(s.target.target_patient, dtype=np.float64), 220.0)
-        streamed = self._refresh_scene(s, stream)
-        for job in scene_jobs + live_jobs:
-            job()
+        # Then the 3D scene: its textures rendered first, then every 3D message of this refresh sent as one
+        # window. Each batch that touches 3D waits in the page for a frame, and GUI batches behind it wait too
+        # (an acknowledgement among them): one such batch per refresh, not a trickle of them while the
+        # textures render, keeps that wait short and rare.
+        sends = [job() for job in scene_jobs + live_jobs]
+        if self.server is not None and (sends or stream):
+            time.sleep(0.005)  # (viser's event loop sends the 2D window before the 3D block holds windows back)
+        with self.server.atomic() if self.server is not None else contextlib.nullcontext():
+            if s.state is State.TRACKING and not self._tracking_layout:
+                # Once tracking runs, the live slices at their true pose matter more than the pre-op planes
+                # (which would hide them) and the skin surface (the most expensive thing to draw, over the
+                # whole view); the operator can show them again under View → Layers.
+                self._tracking_layout = True
+                for layer in self.TRACKING_HIDES:
+                    set_value(self.display_panel.layers[layer], False)
+                if s.target is not None:  # and bring the needle's neighbourhood into view
+                    self.scene.frame_volume(np.asarray(s.target.target_patient, dtype=np.float64), 220.0)
+            streamed = self._refresh_scene(s, stream)
+            for send in sends:
+                send()
         if streamed or live_jobs:
             self._last_stream = now
         self.refreshes += 1
@@ -527,7 +536,7 @@ class ConsoleApp:
                           tip=None if e is None else np.asarray(e.tip_patient),
                           measure=self.selection.measure)
 
-    def _refresh_preop_views(self, s: Snapshot, scene_jobs: list[Callable[[], None]]) -> None:
+    def _refresh_preop_views(self, s: Snapshot, scene_jobs: list[Callable[[], Callable[[], None]]]) -> None:
         """Re-render the pre-op 2D views that changed; their 3D planes are queued on ``scene_jobs``."""
         vol = self.display_volume
         if vol is None:
@@ -553,16 +562,17 @@ class ConsoleApp:
             scene_jobs.append(functools.partial(self._preop_plane_3d, plane, pi, marks, w, lv, show3d))
 
     def _preop_plane_3d(self, plane: str, pi: PlaneImage, marks: SliceMarks, w: float, lv: float,
-                        show3d: bool) -> None:
+                        show3d: bool) -> Callable[[], None]:
+        """Render a pre-op plane's 3D texture; returns what sends it (see ``_refresh``)."""
         if not show3d and self.scene.plane_geometry(f"/preop/{plane}") is not None:
-            self.scene.set_plane_visible(f"/preop/{plane}", False)  # hidden: do not re-send its texture
-            return
+            return functools.partial(self.scene.set_plane_visible, f"/preop/{plane}", False)  # not re-sent
         rgb3d = render_slice(pi.image, pi.T_patient_pixel, window=w, level=lv, marks=marks, scale=2,
                              annotate=False)
-        self.scene.show_plane(f"/preop/{plane}", rgb3d, pi.T_patient_pixel, pi.shape, pickable=True,
-                              visible=show3d)
+        return functools.partial(self.scene.show_plane, f"/preop/{plane}", rgb3d, pi.T_patient_pixel, pi.shape,
+                                 pickable=True, visible=show3d)
 
-    def _refresh_live_views(self, s: Snapshot, scene_jobs: list[Callable[[], None]], stream: bool) -> None:
+    def _refresh_live_views(self, s: Snapshot, scene_jobs: list[Callable[[], Callable[[], None]]],
+                            stream: bool) -> None:
         """Re-render the live 2D views that changed; when ``stream`` (the 3D scene's turn), their planes at
         their true pose are queued on ``scene_jobs`` too."""
         d = self.display_panel
@@ -602,9 +612,10 @@ class ConsoleApp:
                 scene_jobs.append(functools.partial(self._live_slice_3d, g, img, T, marks, w, lv, d.show("live")))
 
     def _live_slice_3d(self, group: int, img: np.ndarray, T: np.ndarray, marks: SliceMarks, w: float, lv: float,
-                       visible: bool) -> None:
+                       visible: bool) -> Callable[[], None]:
         """A live slice at its true pose in 3D, cut to the needle's neighbourhood (target, estimated and
-        kinematic needle): the whole slice is in the 2D view, and in 3D its background would cost frame time."""
+        kinematic needle): the whole slice is in the 2D view, and in 3D its background would cost frame time.
+        Renders it; returns what sends it (see ``_refresh``)."""
         near = [p for p in (marks.target, marks.entry, marks.tip) if p is not None]
         if marks.kinematic is not None:
             near += list(marks.kinematic)
@@ -613,7 +624,8 @@ class ConsoleApp:
         masks = marks.masks if isinstance(marks.masks, list) else []
         m3 = dataclasses.replace(marks, masks=[m[rows, cols] for m in masks])
         rgb = render_slice(img_c, T_c, window=w, level=lv, marks=m3, scale=2, annotate=False)
-        self.scene.live_slice(group, rgb, T_c, (int(img_c.shape[0]), int(img_c.shape[1])), visible)
+        return functools.partial(self.scene.live_slice, group, rgb, T_c, (int(img_c.shape[0]), int(img_c.shape[1])),
+                                 visible)
 
     def _refresh_scene(self, s: Snapshot, stream: bool) -> bool:
         """The 3D scene's nodes that changed. What streams (the needles, from joint states and estimates)

@@ -12,13 +12,16 @@ moments. Per click, on the browser's clock (a MutationObserver, so the DOM chang
 * ``worker_ms`` — from the server's callback to the worker's state change (a robot motion under way is
   finished first: ``robot_moving`` says whether one was).
 
-Last, **EMERGENCY STOP** is clicked once (the procedure running, or just ended) (``emergency_state_ms``: until the
-badge shows EMERGENCY; ``emergency_click_to_worker_ms``: from the click to the worker's state change).
+Last, **EMERGENCY STOP** is clicked once per run (the procedure running, or just ended) (``emergency_state_ms``:
+until the badge shows EMERGENCY; ``emergency_click_to_worker_ms``: from the click to the worker's state change;
+the worst run's).
 
-KEY=VALUE extras: ``clicks`` (24; 4 with ``--quick``), ``scene_hz`` (the console's ``scene_stream_hz``),
-``width`` / ``height`` (1600 × 1000), ``settle_ms`` (6000: the page settles after tracking starts before the
-first click), ``scenario`` (a scenario file). Needs Playwright and chromium (as the
-browser tests do); says so if either is missing.
+KEY=VALUE extras: ``clicks`` (24; 4 with ``--quick``: per run, as far as the procedure lasts), ``runs`` (1:
+procedures one after the other, each on a fresh suite and console, their clicks pooled), ``scene_hz`` (the
+console's ``scene_stream_hz``), ``width`` / ``height`` (1600 × 1000), ``settle_ms`` (6000: the least the page
+settles after tracking starts before the first click; then until its frames come within 60 ms again,
+``page_settle_ms``), ``scenario`` (a scenario file). Needs Playwright and chromium (as the browser tests do);
+says so if either is missing.
 """
 
 from __future__ import annotations
@@ -84,6 +87,25 @@ def _wait(pred: Any, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
+_FRAME_LATENCY_JS = """() => new Promise(r => { const t = performance.now();
+  requestAnimationFrame(() => r(performance.now() - t)); })"""
+
+
+def _wait_prompt_frames(page: Any, timeout_s: float = 90.0, prompt_ms: float = 60.0, n: int = 5) -> float:
+    """Wait until the page's next frame comes within ``prompt_ms`` (the median of the last ``n`` probes, 0.2 s
+    apart): a frame still being drawn (the first ones of a new scene) holds every later one back. Returns the
+    ms waited."""
+    t0 = time.monotonic()
+    lat: list[float] = []
+    while time.monotonic() - t0 < timeout_s:
+        lat.append(float(page.evaluate(_FRAME_LATENCY_JS)))
+        if len(lat) >= n and float(np.median(lat[-n:])) < prompt_ms:
+            return 1000.0 * (time.monotonic() - t0)
+        page.wait_for_timeout(200)
+    raise RuntimeError(f"bench ui-response: the page's frames did not come within {prompt_ms:.0f} ms "
+                       f"in {timeout_s:.0f} s (last {lat[-n:]})")
+
+
 @contextlib.contextmanager
 def _chromium(browser: Any) -> Iterator[Any]:
     """``browser`` if one is given (a test's Playwright browser: one sync Playwright per process), else Debian's
@@ -98,18 +120,12 @@ def _chromium(browser: Any) -> Iterator[Any]:
         raise SystemExit(f"bench ui-response: {exc}") from None
 
 
-def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
-    """The bench; ``browser``: a Playwright browser to use instead of launching chromium."""
-    ex = extra_options(args)
-    quick = bool(getattr(args, "quick", False))
-    clicks = int(ex.get("clicks", 4 if quick else 24))
-    scene_hz = float(ex.get("scene_hz", 1.0))
-    vw, vh = int(ex.get("width", 1600)), int(ex.get("height", 1000))
-    if browser is None and chromium_path() is None:  # before starting anything
-        raise SystemExit("bench ui-response: chromium not found (apt-get install chromium, or set NEEDLE_CHROMIUM)")
+def _one_run(chromium: Any, ex: dict[str, str], clicks: int, scene_hz: float, viewport: tuple[int, int],
+             rng: random.Random) -> dict[str, Any]:
+    """One procedure on a fresh simulated suite and console, clicked in a new page of ``chromium``."""
+    vw, vh = viewport
     from console.commands.serve import build_procedure
 
-    rng = random.Random(int(getattr(args, "seed", 0)))
     scenario = load_scenario(ex.get("scenario"))
     ns = argparse.Namespace(scanner="sim", robot="sim", scanner_ca=None, scanner_insecure=False, licence=None,
                             scenario=ex.get("scenario"), segmenter=None)
@@ -120,6 +136,7 @@ def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
     worker.start()
     app = ConsoleApp(worker, scene_stream_hz=scene_hz).start()
     trials: list[dict[str, Any]] = []
+    warm_ms: float | None = None
     emergency: dict[str, Any] | None = None
     ended_early = ""
     try:
@@ -129,60 +146,87 @@ def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
                 raise RuntimeError(f"bench ui-response: {req.kind} did not finish")
             if worker.state in (State.ABORTED, State.EMERGENCY):
                 raise RuntimeError(f"bench ui-response: the procedure ended at {req.kind}: {worker.state.value}")
-        with _chromium(browser) as chromium:
-            page = chromium.new_page(viewport={"width": vw, "height": vh})
-            try:
-                page.goto(app.url)
-                page.locator("#worker-state").wait_for(timeout=90_000)
-                page.get_by_role("tab", name="Live", exact=True).first.click()
-                page.get_by_role("tab", name="Live slices", exact=True).first.click()
-                _wait(lambda: watch.estimates >= 2, 120, "two needle estimates")
-                # the page's first frames of the tracking scene (software WebGL compiles its shaders then)
-                # take seconds: an operator has used the page for minutes before pausing
-                page.wait_for_timeout(float(ex.get("settle_ms", 6000)))
-                for i in range(clicks):
-                    kind = "pause" if i % 2 == 0 else "resume"
-                    if worker.state is not (State.TRACKING if kind == "pause" else State.PAUSED):
-                        ended_early = worker.state.value
-                        break
-                    label, new = ("Pause", "paused") if kind == "pause" else ("Resume tracking", "tracking")
-                    moving = watch.moving
-                    sel_ack = _ACK.format(label)
-                    # the procedure may end (target reached) between the check above and the click
-                    sel_state = ",".join(_STATE.format(st) for st in (new, "target_reached", "aborted"))
-                    r = timed_click(page, label, sel_ack, sel_state)
-                    if worker.state.is_terminal:
-                        ended_early = worker.state.value
-                        break
-                    t_server = r[sel_ack]["to_server_ms"]
-                    t_click = r[sel_ack]["t_click_unix_ms"]
-                    t_change = watch.change_after(new, (t_click or 0.0) / 1000.0)
-                    trials.append({"click": kind, "ack_ms": r[sel_ack]["total_ms"],
-                                   "state_ms": r[sel_state]["total_ms"], "to_server_ms": t_server,
-                                   "robot_moving": moving,
-                                   "worker_ms": None if t_change is None or t_click is None or t_server is None
-                                   else 1000.0 * t_change - (t_click + t_server)})
-                    if kind == "pause":
-                        page.wait_for_timeout(rng.uniform(400, 900))
-                    else:
-                        page.wait_for_timeout(rng.uniform(1200, 3000))  # let tracking run (and move) again
-                if worker.state is not State.EMERGENCY:  # last, EMERGENCY STOP (reachable in every state)
-                    sel = _STATE.format("emergency")
-                    moving = watch.moving
-                    r = timed_click(page, "EMERGENCY STOP", sel)
-                    t0 = r[sel]["t_click_unix_ms"] or 0.0
-                    t_em = watch.change_after("emergency", t0 / 1000.0)
-                    emergency = {"click": "emergency", "ack_ms": None, "state_ms": r[sel]["total_ms"],
-                                 "to_server_ms": None, "robot_moving": moving,
-                                 "worker_ms": None if t_em is None else 1000.0 * t_em - t0}
-            finally:
-                page.close()
+        page = chromium.new_page(viewport={"width": vw, "height": vh})
+        try:
+            page.goto(app.url)
+            page.locator("#worker-state").wait_for(timeout=90_000)
+            page.get_by_role("tab", name="Live", exact=True).first.click()
+            page.get_by_role("tab", name="Live slices", exact=True).first.click()
+            _wait(lambda: watch.estimates >= 2, 120, "two needle estimates")
+            # the page's first frames of the tracking scene take seconds with software WebGL (it compiles
+            # its shaders and uploads its textures then): an operator has used the page for minutes before
+            # pausing. At least settle_ms, then until the page's frames come promptly again.
+            page.wait_for_timeout(float(ex.get("settle_ms", 6000)))
+            warm_ms = _wait_prompt_frames(page)
+            for i in range(clicks):
+                kind = "pause" if i % 2 == 0 else "resume"
+                if worker.state is not (State.TRACKING if kind == "pause" else State.PAUSED):
+                    ended_early = worker.state.value
+                    break
+                label, new = ("Pause", "paused") if kind == "pause" else ("Resume tracking", "tracking")
+                moving = watch.moving
+                sel_ack = _ACK.format(label)
+                # the procedure may end (target reached) between the check above and the click
+                sel_state = ",".join(_STATE.format(st) for st in (new, "target_reached", "aborted"))
+                r = timed_click(page, label, sel_ack, sel_state)
+                if worker.state.is_terminal:
+                    ended_early = worker.state.value
+                    break
+                t_server = r[sel_ack]["to_server_ms"]
+                t_click = r[sel_ack]["t_click_unix_ms"]
+                t_change = watch.change_after(new, (t_click or 0.0) / 1000.0)
+                trials.append({"click": kind, "ack_ms": r[sel_ack]["total_ms"],
+                               "state_ms": r[sel_state]["total_ms"], "to_server_ms": t_server,
+                               "robot_moving": moving,
+                               "worker_ms": None if t_change is None or t_click is None or t_server is None
+                               else 1000.0 * t_change - (t_click + t_server)})
+                if kind == "pause":
+                    page.wait_for_timeout(rng.uniform(400, 900))
+                else:
+                    page.wait_for_timeout(rng.uniform(1200, 3000))  # let tracking run (and move) again
+            if worker.state is not State.EMERGENCY:  # last, EMERGENCY STOP (reachable in every state)
+                sel = _STATE.format("emergency")
+                moving = watch.moving
+                r = timed_click(page, "EMERGENCY STOP", sel)
+                t0 = r[sel]["t_click_unix_ms"] or 0.0
+                t_em = watch.change_after("emergency", t0 / 1000.0)
+                emergency = {"click": "emergency", "ack_ms": None, "state_ms": r[sel]["total_ms"],
+                             "to_server_ms": None, "robot_moving": moving,
+                             "worker_ms": None if t_em is None else 1000.0 * t_em - t0}
+        finally:
+            page.close()
     finally:
         app.stop()
         worker.stop()
         release()
-    summary: dict[str, Any] = {"clicks": len(trials), "scene_stream_hz": scene_hz,
-                               "viewport_px": f"{vw}x{vh}"}
+    return {"trials": trials, "emergency": emergency, "ended_early": ended_early, "page_settle_ms": warm_ms,
+            "outcome": getattr(procedure, "outcome", None)}
+
+
+def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
+    """The bench; ``browser``: a Playwright browser to use instead of launching chromium."""
+    ex = extra_options(args)
+    quick = bool(getattr(args, "quick", False))
+    clicks = int(ex.get("clicks", 4 if quick else 24))
+    runs = int(ex.get("runs", 1))
+    scene_hz = float(ex.get("scene_hz", 1.0))
+    vw, vh = int(ex.get("width", 1600)), int(ex.get("height", 1000))
+    if browser is None and chromium_path() is None:  # before starting anything
+        raise SystemExit("bench ui-response: chromium not found (apt-get install chromium, or set NEEDLE_CHROMIUM)")
+    rng = random.Random(int(getattr(args, "seed", 0)))
+    trials: list[dict[str, Any]] = []
+    emergencies: list[dict[str, Any]] = []
+    per_run: list[dict[str, Any]] = []
+    with _chromium(browser) as chromium:
+        for n in range(runs):
+            r = _one_run(chromium, ex, clicks, scene_hz, (vw, vh), rng)
+            trials += [dict(t, run=n) for t in r.pop("trials")]
+            if r["emergency"] is not None:
+                emergencies.append(dict(r["emergency"], run=n))
+            per_run.append({k: v for k, v in r.items() if k != "emergency"})
+    summary: dict[str, Any] = {"clicks": len(trials), "runs": runs, "scene_stream_hz": scene_hz,
+                               "viewport_px": f"{vw}x{vh}",
+                               "page_settle_ms_max": max((r["page_settle_ms"] or 0.0) for r in per_run)}
     for kind in ("pause", "resume"):
         rows = [t for t in trials if t["click"] == kind]
         for key in ("ack_ms", "state_ms", "to_server_ms", "worker_ms"):
@@ -193,13 +237,16 @@ def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
     still = [t["state_ms"] for t in trials if t["click"] == "pause" and not t["robot_moving"]]
     summary["pause_state_robot_still_ms_median"] = _stats(still)["median"]
     summary["pause_clicks_robot_moving"] = sum(1 for t in trials if t["click"] == "pause" and t["robot_moving"])
-    if ended_early:
-        summary["procedure_ended_before_all_clicks"] = ended_early
-    summary["procedure_outcome"] = getattr(procedure, "outcome", None)
-    if emergency is not None:
-        trials.append(emergency)
-        summary["emergency_state_ms"] = emergency["state_ms"]
-        summary["emergency_click_to_worker_ms"] = emergency["worker_ms"]
-    return {"trials": trials, "summary": summary,
+    summary["procedure_ended_before_all_clicks"] = [r["ended_early"] for r in per_run]
+    summary["procedure_outcome"] = [r["outcome"] for r in per_run]
+    if emergencies:
+        trials += emergencies
+        for stat, v in _stats([e["state_ms"] for e in emergencies]).items():
+            summary[f"emergency_state_ms_{stat}"] = v
+        for stat, v in _stats([e["worker_ms"] for e in emergencies]).items():
+            summary[f"emergency_click_to_worker_ms_{stat}"] = v
+        summary["emergency_state_ms"] = summary["emergency_state_ms_max"]  # the worst run's
+        summary["emergency_click_to_worker_ms"] = summary["emergency_click_to_worker_ms_max"]
+    return {"trials": trials, "runs": per_run, "summary": summary,
             "note": "browser clock, DOM change seen by a MutationObserver (not its paint); headless chromium with "
                     "software WebGL (SwiftShader) on the same cores as the console, the tracker and the simulator"}

@@ -42,6 +42,9 @@ class ConsoleScene:
         self._lock = threading.Lock()
         self._planes: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
         self._images: dict[str, viser.ImageHandle] = {}
+        self._nodes: dict[str, tuple[object, viser.SceneNodeHandle]] = {}
+        """Markers and line segments by name, with what fixes their look: a node that only moves is updated in
+        place (one small message; the page keeps its three.js object) instead of being added again."""
         self.scene.set_up_direction("+z")
         self.scene.world_axes.visible = False
         self.scene.add_frame("/patient_axes", axes_length=30.0, axes_radius=0.8, origin_radius=1.5)
@@ -137,10 +140,26 @@ class ConsoleScene:
     # ------------------------------------------------------------------ surfaces
     def show_mesh(self, name: str, mesh: Mesh, colour: tuple[int, int, int], opacity: float) -> None:
         if mesh.empty:
-            self.scene.remove_by_name(name)
+            self.remove(name)
             return
         self.scene.add_mesh_simple(name, mesh.vertices.astype(np.float32), mesh.faces, color=colour,
                                    opacity=opacity, side="double", cast_shadow=False, receive_shadow=False)
+
+    def remove(self, name: str) -> None:
+        """Remove node ``name`` and everything under it."""
+        with self._lock:
+            for n in [n for n in self._nodes if n == name or n.startswith(name + "/")]:
+                del self._nodes[n]
+        self.scene.remove_by_name(name)
+
+    def _reusable(self, name: str, look: object) -> viser.SceneNodeHandle | None:
+        with self._lock:
+            entry = self._nodes.get(name)
+        return entry[1] if entry is not None and entry[0] == look else None
+
+    def _keep(self, name: str, look: object, handle: viser.SceneNodeHandle) -> None:
+        with self._lock:
+            self._nodes[name] = (look, handle)
 
     def set_visible(self, name: str, visible: bool) -> None:
         h = self.scene.get_handle_by_name(name)
@@ -151,12 +170,17 @@ class ConsoleScene:
     def marker(self, name: str, p: np.ndarray | None, colour: tuple[int, int, int], radius: float = 2.0,
                label: str | None = None) -> None:
         if p is None:
-            self.scene.remove_by_name(name)
+            self.remove(name)
             return
         a = np.asarray(p, dtype=np.float64).reshape(3)
         pos = (float(a[0]), float(a[1]), float(a[2]))
-        self.scene.add_icosphere(name, radius=radius, color=colour, position=pos, cast_shadow=False,
-                                 receive_shadow=False)
+        look = ("marker", colour, radius, label)
+        h = self._reusable(name, look)
+        if h is not None:
+            h.position = pos
+            return
+        self._keep(name, look, self.scene.add_icosphere(name, radius=radius, color=colour, position=pos,
+                                                        cast_shadow=False, receive_shadow=False))
         if label:
             self.scene.add_label(name + "/label", label, position=(radius + 1.0, 0.0, radius + 1.0))
 
@@ -164,13 +188,19 @@ class ConsoleScene:
                  thickness_px: float = 3.0) -> None:
         """Line segments ``(N, 2, 3)`` patient mm, drawn ``thickness_px`` screen pixels wide."""
         if points is None or len(points) == 0:
-            self.scene.remove_by_name(name)
+            self.remove(name)
             return
-        self.scene.add_line_segments(name, np.asarray(points, dtype=np.float32), colour,
-                                     thickness=thickness_px, thickness_units="screen")
+        pts = np.asarray(points, dtype=np.float32)
+        look = ("segments", colour, thickness_px, pts.shape)
+        h = self._reusable(name, look)
+        if isinstance(h, viser.LineSegmentsHandle):
+            h.points = pts
+            return
+        self._keep(name, look, self.scene.add_line_segments(name, pts, colour, thickness=thickness_px,
+                                                            thickness_units="screen"))
 
     def fiducials(self, points: list[list[float]]) -> None:
-        self.scene.remove_by_name("/registration")
+        self.remove("/registration")
         for n, p in enumerate(points):
             self.marker(f"/registration/fiducials/f{n}", np.asarray(p), (200, 120, 255), 2.5)
 
@@ -178,7 +208,7 @@ class ConsoleScene:
                tip_colour: tuple[int, int, int] | None = None, entry_colour: tuple[int, int, int] | None = None
                ) -> None:
         if hub is None or tip is None:
-            self.scene.remove_by_name(name)
+            self.remove(name)
             return
         self.segments(name + "/axis", np.asarray([[hub, tip]]), colour, 4.0)
         if tip_colour is not None:
@@ -199,4 +229,4 @@ class ConsoleScene:
         if visible:
             self.segments(key + "_frame", seg, _LIVE_COLOURS.get(group, (200, 200, 200)), 2.0)
         else:
-            self.scene.remove_by_name(key + "_frame")
+            self.remove(key + "_frame")

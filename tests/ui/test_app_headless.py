@@ -3,6 +3,7 @@ ray on a slice plane picking the target, an unreachable plan showing its reason,
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -104,21 +105,12 @@ def test_viewer_requests_are_not_sent(app: tuple[ConsoleApp, ProcedureWorker, Pr
     assert worker.state is State.EMERGENCY
 
 
-def test_tracking_streams_the_3d_scene_at_its_own_rate() -> None:
-    """While tracking, the 2D live views follow every frame but the 3D scene's live slices go out at ≤
-    ``scene_stream_hz``, cut to the needle's neighbourhood; the pre-op planes
-    and the skin surface are hidden when tracking starts."""
+@contextlib.contextmanager
+def _tracking(scene_stream_hz: float) -> Iterator[tuple[ConsoleApp, ProcedureWorker, ProcedureDouble]]:
+    """A console (synchronous worker, 50 Hz refresh) taken through the guided flow into TRACKING."""
     double = ProcedureDouble(seed=2)
     worker = ProcedureWorker(double, synchronous=True)
-    a = ConsoleApp(worker, refresh_hz=50.0, scene_stream_hz=1e-4).start()
-    sent_3d: list[tuple[int, tuple[int, int]]] = []
-    real_live_slice = a.scene.live_slice
-
-    def counting_live_slice(group: int, rgb: np.ndarray, T: np.ndarray, shape: tuple[int, int], vis: bool) -> None:
-        sent_3d.append((group, shape))
-        real_live_slice(group, rgb, T, shape, vis)
-
-    a.scene.live_slice = counting_live_slice  # type: ignore[method-assign]
+    a = ConsoleApp(worker, refresh_hz=50.0, scene_stream_hz=scene_stream_hz).start()
     try:
         for _ in range(3):
             a.next_step(None)
@@ -127,6 +119,26 @@ def test_tracking_streams_the_3d_scene_at_its_own_rate() -> None:
         for _ in range(5):  # SetTarget, Plan, Move, InitialInsert, StartTracking
             a.next_step(None)
         assert worker.state is State.TRACKING
+        yield a, worker, double
+    finally:
+        a.stop()
+        worker.stop()
+
+
+def test_tracking_streams_the_3d_scene_at_its_own_rate() -> None:
+    """While tracking, the 2D live views follow every frame but the 3D scene's live slices go out at ≤
+    ``scene_stream_hz``, cut to the needle's neighbourhood; the pre-op planes
+    and the skin surface are hidden when tracking starts."""
+    with _tracking(1e-4) as (a, worker, _):
+        sent_3d: list[tuple[int, tuple[int, int]]] = []
+        real_live_slice = a.scene.live_slice
+
+        def counting_live_slice(group: int, rgb: np.ndarray, T: np.ndarray, shape: tuple[int, int],
+                                vis: bool) -> None:
+            sent_3d.append((group, shape))
+            real_live_slice(group, rgb, T, shape, vis)
+
+        a.scene.live_slice = counting_live_slice  # type: ignore[method-assign]
         images_2d = set()
         for _ in range(12):
             worker.step()
@@ -144,6 +156,38 @@ def test_tracking_streams_the_3d_scene_at_its_own_rate() -> None:
             assert shape[0] * shape[1] < full[0] * full[1], (g, shape, full)  # cut to the needle, not whole
         assert not a.display_panel.show("preop") and not a.display_panel.show("body")
         assert a.display_panel.show("live") and a.display_panel.show("lesion")
-    finally:
-        a.stop()
-        worker.stop()
+
+
+def test_a_refresh_sends_its_3d_messages_as_one_block_and_moves_needles_in_place() -> None:
+    """viser's page draws a frame before it applies a batch that touches the 3D scene, and a GUI batch behind
+    such a batch waits with it: so every 3D message of a refresh is queued inside one atomic block (one
+    window), and a needle that only moved is updated in place, not added again."""
+    with _tracking(1e-4) as (a, worker, _):
+        assert a.server is not None
+        ws = a.server._websock_server  # viser's message buffer: the only way to see windows without a browser
+        buffer = ws.get_message_buffer()
+        queued: list[tuple[str, str, bool]] = []
+        real_queue = ws.queue_message
+
+        def recording_queue(message: Any) -> None:
+            queued.append((type(message).__name__, str(getattr(message, "name", "")), buffer.atomic_counter > 0))
+            real_queue(message)
+
+        ws.queue_message = recording_queue  # type: ignore[method-assign]
+        a.scene_stream_period_s = 0.0
+        streamed: list[tuple[str, str, bool]] = []
+        for _ in range(6):
+            worker.step()
+            queued.clear()
+            a.refresh()
+            scene = [q for q in queued if not q[0].startswith(("Gui", "Notification", "RemoveNotification"))]
+            assert scene, queued  # the stream's turn: the live slices and needles went out ...
+            assert all(inside for _, _, inside in scene), [q for q in scene if not q[2]]  # ... in one block
+            gui = [q for q in queued if q[0].startswith("Gui")]
+            assert gui and not all(inside for _, _, inside in gui)  # (the 2D side went out before it)
+            streamed += scene
+        needle = [q for q in streamed if q[1].startswith(("/live/estimate", "/robot/kinematic"))]
+        moved = [q for q in needle if q[0] in ("SceneNodeUpdateMessage", "SetPositionMessage")]
+        assert moved, sorted(set(streamed))  # the needles moved in these refreshes ...
+        adds = [q[1] for q in needle if q[0] in ("LineSegmentsMessage", "IcosphereMessage")]
+        assert len(adds) == len(set(adds)), adds  # ... in place: each node added once (when it first appears)
