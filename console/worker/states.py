@@ -87,6 +87,27 @@ PREREQUISITE: dict[str, str] = {
 }
 
 
+#: Pre-op steps that the procedure leaves behind once it is past them (a refusal then says so, not what to do
+#: first), and what the operator can do instead.
+PASSED_STEP_HINT: dict[str, str] = {
+    "AcquireVolume": "",
+    "Register": "",
+    "SetTarget": "; to change the target, pause tracking and use Re-plan",
+    "Plan": "; to change the trajectory, pause tracking and use Re-plan",
+    "Move": "",
+    "InitialInsert": "",
+}
+
+
+def _past_step(kind: str, state: State) -> bool:
+    """True if ``state`` lies beyond every state of the guided flow in which ``kind`` is admitted."""
+    order = {s: i for i, s in enumerate(GUIDED_STEPS)}
+    order[State.PAUSED] = order[State.TRACKING]
+    here = order.get(state)
+    steps = [order[s] for s in ADMITTED.get(kind, ()) if s in order]
+    return here is not None and bool(steps) and here > max(steps)
+
+
 def refusal_reason(kind: str, state: State) -> str | None:
     """None if ``kind`` is admitted in ``state``; otherwise why not, in words for the operator."""
     if kind in ("Emergency", "Shutdown", "Abort"):
@@ -98,4 +119,7 @@ def refusal_reason(kind: str, state: State) -> str | None:
         return f"unknown request {kind!r}"
     if state in admitted:
         return None
+    if kind in PASSED_STEP_HINT and _past_step(kind, state):
+        return (f"{kind} is not possible in state '{state.value}': the procedure is past this step"
+                f"{PASSED_STEP_HINT[kind]}")
     return f"{kind} is not possible in state '{state.value}': {PREREQUISITE.get(kind, 'wrong state')}"

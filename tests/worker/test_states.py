@@ -21,6 +21,15 @@ def test_steps_cannot_be_skipped():
     assert refusal_reason("StartTracking", State.ALIGNED) is not None
 
 
+def test_a_step_already_passed_is_refused_as_passed_not_as_missing():
+    why = refusal_reason("Plan", State.TRACKING) or ""
+    assert "past this step" in why and "Re-plan" in why and "choose a target first" not in why
+    assert "past this step" in (refusal_reason("Register", State.PAUSED) or "")
+    assert "past this step" in (refusal_reason("Move", State.INSERTED) or "")
+    assert "past this step" not in (refusal_reason("Move", State.TARGET_SET) or "x")  # not yet there: what first
+    assert refusal_reason("Plan", State.PLANNED) is None  # re-planning before the move stays possible
+
+
 def test_each_guided_step_admits_the_request_that_leads_to_the_next():
     leads_to = {State.IDLE: "Connect", State.CONNECTED: "AcquireVolume", State.VOLUME_ACQUIRED: "Register",
                 State.REGISTERED: "SetTarget", State.TARGET_SET: "Plan", State.PLANNED: "Move",
