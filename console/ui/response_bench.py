@@ -16,6 +16,9 @@ Last, **EMERGENCY STOP** is clicked once per run (the procedure running, or just
 until the badge shows EMERGENCY; ``emergency_click_to_worker_ms``: from the click to the worker's state change;
 the worst run's).
 
+Per run the page is watched for lost WebGL contexts and script errors; ``stale_badge_clicks`` counts clicks whose
+badge came more than 5 s after the worker's state change (the page applied nothing meanwhile).
+
 KEY=VALUE extras: ``clicks`` (24; 4 with ``--quick``: per run, as far as the procedure lasts), ``runs`` (1:
 procedures one after the other, each on a fresh suite and console, their clicks pooled), ``scene_hz`` (the
 console's ``scene_stream_hz``), ``width`` / ``height`` (1600 × 1000), ``settle_ms`` (6000: the least the page
@@ -87,6 +90,11 @@ def _wait(pred: Any, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
+_PAGE_WATCH_JS = """window.__needleContextLost = [];
+window.addEventListener('webglcontextlost', () => window.__needleContextLost.push(Date.now()), true);"""
+"""In the bench's page before viser's: when a WebGL context was lost (the page then renders nothing, and viser's
+page applies no message that touches the 3D scene, nor any behind it, until it is restored)."""
+
 _FRAME_LATENCY_JS = """() => new Promise(r => { const t = performance.now();
   requestAnimationFrame(() => r(performance.now() - t)); })"""
 
@@ -137,6 +145,7 @@ def _one_run(chromium: Any, ex: dict[str, str], clicks: int, scene_hz: float, vi
     app = ConsoleApp(worker, scene_stream_hz=scene_hz).start()
     trials: list[dict[str, Any]] = []
     warm_ms: float | None = None
+    context_losses: list[float] = []
     emergency: dict[str, Any] | None = None
     ended_early = ""
     try:
@@ -147,6 +156,10 @@ def _one_run(chromium: Any, ex: dict[str, str], clicks: int, scene_hz: float, vi
             if worker.state in (State.ABORTED, State.EMERGENCY):
                 raise RuntimeError(f"bench ui-response: the procedure ended at {req.kind}: {worker.state.value}")
         page = chromium.new_page(viewport={"width": vw, "height": vh})
+        page.add_init_script(_PAGE_WATCH_JS)
+        errors: list[str] = []
+        page.on("pageerror", lambda exc: errors.append(str(exc)[:300]))
+        page.on("console", lambda m: errors.append(m.text[:300]) if m.type == "error" else None)
         try:
             page.goto(app.url)
             page.locator("#worker-state").wait_for(timeout=90_000)
@@ -194,13 +207,16 @@ def _one_run(chromium: Any, ex: dict[str, str], clicks: int, scene_hz: float, vi
                              "to_server_ms": None, "robot_moving": moving,
                              "worker_ms": None if t_em is None else 1000.0 * t_em - t0}
         finally:
+            with contextlib.suppress(Exception):
+                context_losses = list(page.evaluate("() => window.__needleContextLost || []"))
             page.close()
     finally:
         app.stop()
         worker.stop()
         release()
     return {"trials": trials, "emergency": emergency, "ended_early": ended_early, "page_settle_ms": warm_ms,
-            "outcome": getattr(procedure, "outcome", None)}
+            "outcome": getattr(procedure, "outcome", None), "webgl_context_losses": context_losses,
+            "page_errors": errors[:20]}
 
 
 def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
@@ -237,6 +253,11 @@ def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
     still = [t["state_ms"] for t in trials if t["click"] == "pause" and not t["robot_moving"]]
     summary["pause_state_robot_still_ms_median"] = _stats(still)["median"]
     summary["pause_clicks_robot_moving"] = sum(1 for t in trials if t["click"] == "pause" and t["robot_moving"])
+    # a badge far later than the worker's state change (the page applied nothing meanwhile)
+    summary["stale_badge_clicks"] = sum(1 for t in trials if t["state_ms"] is not None and t["worker_ms"] is not None
+                                        and t["state_ms"] - t["worker_ms"] > 5000.0)
+    summary["webgl_context_losses"] = sum(len(r["webgl_context_losses"]) for r in per_run)
+    summary["page_errors"] = sum(len(r["page_errors"]) for r in per_run)
     summary["procedure_ended_before_all_clicks"] = [r["ended_early"] for r in per_run]
     summary["procedure_outcome"] = [r["outcome"] for r in per_run]
     if emergencies:

@@ -25,4 +25,5 @@ def test_ui_response_bench_quick_run(browser: Any) -> None:
         assert t["worker_ms"] is not None  # the worker's state change was seen and matched to the click
     s = report["summary"]
     assert s["clicks"] == 2 and s["emergency_state_ms"] is not None
+    assert {"stale_badge_clicks", "webgl_context_losses", "page_errors"} <= set(s)  # the page was watched
     assert {"pause_ack_ms_median", "resume_state_ms_p95", "ack_under_200ms_fraction"} <= set(s)
