@@ -3,6 +3,7 @@ ray on a slice plane picking the target, an unreachable plan showing its reason,
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import time
 from collections.abc import Iterator
@@ -191,3 +192,29 @@ def test_a_refresh_sends_its_3d_messages_as_one_block_and_moves_needles_in_place
         assert moved, sorted(set(streamed))  # the needles moved in these refreshes ...
         adds = [q[1] for q in needle if q[0] in ("LineSegmentsMessage", "IcosphereMessage")]
         assert len(adds) == len(set(adds)), adds  # ... in place: each node added once (when it first appears)
+
+
+def test_a_tracking_click_is_acknowledged_at_once_and_says_when_it_waits_for_the_robot() -> None:
+    """The acknowledgement is written by the click's own callback (not at the next UI refresh) and, while the
+    robot moves, says that the request waits for the needle's current motion."""
+    from types import SimpleNamespace
+
+    from console.worker import events as ev
+
+    def click(button: Any) -> None:  # viser's click callbacks, run as its event loop runs them
+        for cb in button._impl.update_cb:
+            asyncio.run(cb(SimpleNamespace(client=None)))
+
+    with _tracking(1e-4) as (a, worker, _):
+        panel = a.tracking_panel
+        a.model.on_event(ev.JointState(q_steps=[0, 0, 0, 0, 0], moving=True, supply_kPa=600.0))
+        a.refresh()
+        click(panel.pause)
+        assert "Pause requested" in panel.ack.content
+        assert "after the needle's current motion" in panel.ack.content
+        assert worker.state is State.PAUSED  # (the synchronous worker takes it at once)
+        a.model.on_event(ev.JointState(q_steps=[0, 0, 0, 0, 0], moving=False, supply_kPa=600.0))
+        a.refresh()
+        click(panel.start)
+        assert "Resume tracking requested" in panel.ack.content
+        assert "after the needle" not in panel.ack.content
