@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -201,9 +202,11 @@ def test_a_tracking_click_is_acknowledged_at_once_and_says_when_it_waits_for_the
 
     from console.worker import events as ev
 
-    def click(button: Any) -> None:  # viser's click callbacks, run as its event loop runs them
-        for cb in button._impl.update_cb:
-            asyncio.run(cb(SimpleNamespace(client=None)))
+    def click(button: Any) -> None:  # viser's click callbacks, run on an event loop of their own (in a thread:
+        for cb in button._impl.update_cb:  # this one may hold a running loop, e.g. Playwright's)
+            t = threading.Thread(target=asyncio.run, args=(cb(SimpleNamespace(client=None)),))
+            t.start()
+            t.join(10.0)
 
     with _tracking(1e-4) as (a, worker, _):
         panel = a.tracking_panel
