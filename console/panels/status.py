@@ -3,6 +3,8 @@ connection summary. Always visible, above the tabs."""
 
 from __future__ import annotations
 
+import time
+
 from console.ui.model import Snapshot
 from console.worker import GUIDED_STEPS, State, refusal_reason
 
@@ -27,6 +29,36 @@ STATE_COLOURS: dict[State, str] = {
     State.INSERTED: "#8957e5", State.TRACKING: "#2ea043", State.PAUSED: "#d29922",
     State.TARGET_REACHED: "#2ea043", State.ABORTED: "#da3633", State.EMERGENCY: "#da3633",
 }
+
+
+#: A display that has not been refreshed for this long says so (the server refreshes its liveness line every
+#: second; three missed refreshes are not a slow frame).
+STALE_AFTER_S = 3.0
+
+_STALE_CSS = "<style>@keyframes needle-stale{from{visibility:hidden;opacity:0}to{visibility:visible;opacity:1}}</style>"
+
+
+def liveness_html(now_unix_s: float, beat: int) -> str:
+    """The line under the state badge that proves this page is being updated.
+
+    The server sends it anew every second. The page replaces its DOM each time, which restarts a pure-CSS
+    animation whose delay is :data:`STALE_AFTER_S`. If the page stops applying the server's messages (the
+    server or its refresh hung, the network stalled, or the page is stuck behind a 3D frame it cannot draw),
+    nothing restarts it, and a red "DISPLAY NOT UPDATING" warning appears with the time of the last update.
+    Nothing runs in the page but CSS: viser lets a console add no scripts.
+    """
+    clock = time.strftime("%H:%M:%S", time.localtime(now_unix_s))
+    # over what lies below it (no layout shift) and letting clicks through to it (EMERGENCY among them)
+    warn = (f"<div class='stale-warning' style='position:absolute;top:100%;left:0;right:0;z-index:20;"
+            f"pointer-events:none;visibility:hidden;opacity:0;"
+            f"animation:needle-stale 0.01s linear {STALE_AFTER_S:g}s forwards'>"
+            f"<div style='background:#da3633;color:white;font-weight:700;padding:6px 10px;border-radius:6px;"
+            f"margin-top:4px'>DISPLAY NOT UPDATING since {clock}<div style='font-weight:400;font-size:11px'>"
+            f"What this page shows may be out of date: do not act on it; reload the page. Its buttons "
+            f"(EMERGENCY STOP too) still reach the console if the console is running.</div></div></div>")
+    return (f"{_STALE_CSS}<div id='display-live' data-beat='{beat}' data-server-time='{now_unix_s:.3f}' "
+            f"style='position:relative;font-size:10px;color:#6e7681;margin-top:2px'>"
+            f"display live · server {clock}{warn}</div>")
 
 
 def step_index(state: State) -> int:
@@ -70,6 +102,9 @@ class StatusPanel:
         self.ctx = ctx
         gui = ctx.server.gui
         self.badge = gui.add_html(self._badge(State.IDLE, "", None))
+        self._beat = 0
+        self._beat_second = int(time.time())
+        self.live = gui.add_html(liveness_html(time.time(), self._beat))
         self.steps = gui.add_html(steps_html(State.IDLE))
         self._last: tuple[object, ...] = ()
 
@@ -88,9 +123,20 @@ class StatusPanel:
                 f"STATE: {esc(state.value.upper().replace('_', ' '))}{extra}</div>{conn}")
 
     def update(self, s: Snapshot) -> None:
+        self.beat()
         key = (s.state, s.state_reason, s.connection.seq if s.connection else None)
         if key == self._last:
             return
         self._last = key
         self.badge.content = self._badge(s.state, s.state_reason, s)
         self.steps.content = steps_html(s.state)
+
+    def beat(self, now_unix_s: float | None = None) -> bool:
+        """Send the liveness line anew if a new second began since the last one (True if it was sent)."""
+        now = time.time() if now_unix_s is None else now_unix_s
+        if int(now) == self._beat_second:
+            return False
+        self._beat_second = int(now)
+        self._beat += 1
+        self.live.content = liveness_html(now, self._beat)
+        return True
