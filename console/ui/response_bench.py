@@ -16,8 +16,11 @@ Last, **EMERGENCY STOP** is clicked once per run (the procedure running, or just
 until the badge shows EMERGENCY; ``emergency_click_to_worker_ms``: from the click to the worker's state change;
 the worst run's).
 
-Per run the page is watched for lost WebGL contexts and script errors; ``stale_badge_clicks`` counts clicks whose
-badge came more than 5 s after the worker's state change (the page applied nothing meanwhile).
+Per run the page is watched for lost WebGL contexts, script errors, frames that came > 1 s after being asked for
+(``frame_stalls``), > 1 s gaps of its main thread (``main_thread_stalls``) and the console's own "DISPLAY NOT
+UPDATING" warning shown (``stale_warnings``), counted from the first click (the run's lists have them all);
+``stale_badge_clicks`` counts clicks
+whose badge came more than 5 s after the worker's state change (the page applied nothing meanwhile).
 
 KEY=VALUE extras: ``clicks`` (24; 4 with ``--quick``: per run, as far as the procedure lasts), ``runs`` (1:
 procedures one after the other, each on a fresh suite and console, their clicks pooled), ``scene_hz`` (the
@@ -90,10 +93,60 @@ def _wait(pred: Any, timeout_s: float, what: str) -> None:
         time.sleep(0.05)
 
 
-_PAGE_WATCH_JS = """window.__needleContextLost = [];
-window.addEventListener('webglcontextlost', () => window.__needleContextLost.push(Date.now()), true);"""
-"""In the bench's page before viser's: when a WebGL context was lost (the page then renders nothing, and viser's
-page applies no message that touches the 3D scene, nor any behind it, until it is restored)."""
+_PAGE_WATCH_JS = """(() => {
+  const w = window;
+  w.__needleWatch = {contextLost: [], frameStalls: [], mainStalls: []};
+  w.addEventListener('webglcontextlost', () => w.__needleWatch.contextLost.push(Date.now()), true);
+  let last = performance.now();
+  setInterval(() => {
+    const now = performance.now();
+    if (now - last > STALL_MS) w.__needleWatch.mainStalls.push([Date.now(), Math.round(now - last)]);
+    last = now;
+  }, 200);
+  let pending = false;
+  w.__needleWatch.probe = () => {
+    if (pending) return;
+    pending = true;
+    const t = performance.now();
+    requestAnimationFrame(() => {
+      pending = false;
+      const waited = performance.now() - t;
+      if (waited > STALL_MS) w.__needleWatch.frameStalls.push([Date.now(), Math.round(waited)]);
+    });
+  };
+  setInterval(w.__needleWatch.probe, 1000);
+  let staleFrom = null;
+  w.__needleWatch.staleWarnings = [];
+  setInterval(() => {
+    const el = document.querySelector('#display-live .stale-warning');
+    const shown = el !== null && getComputedStyle(el).visibility === 'visible';
+    if (shown && staleFrom === null) staleFrom = Date.now();
+    if (!shown && staleFrom !== null) {
+      w.__needleWatch.staleWarnings.push([Date.now(), Date.now() - staleFrom]);
+      staleFrom = null;
+    }
+  }, 250);
+  w.__needleWatch.openStale = () => staleFrom === null ? [] : [[Date.now(), Date.now() - staleFrom]];
+})();""".replace("STALL_MS", "1000")
+"""In the bench's page before viser's: lost WebGL contexts (the page then renders nothing, and viser's page
+applies no message that touches the 3D scene, nor any behind it, until it is restored); frames that came more
+than 1 s after they were asked for (one is asked for every second: viser's page applies a 3D batch, and every
+message behind it, only in a frame); gaps of more than 1 s in the page's main thread (a 200 ms timer ran
+late: the page's own scripts held it); and the times the console's own "DISPLAY NOT UPDATING" warning showed
+(console.panels.status.liveness_html; polled every 250 ms). Each as [unix ms at its end, ms]."""
+
+
+def page_watch(page: Any) -> dict[str, list[Any]]:
+    """What :data:`_PAGE_WATCH_JS` recorded in ``page`` so far (empty lists if it was not installed)."""
+    got = page.evaluate("() => { const w = window.__needleWatch; return w ? {contextLost: w.contextLost, "
+                        "frameStalls: w.frameStalls, mainStalls: w.mainStalls, "
+                        "staleWarnings: [...w.staleWarnings, ...w.openStale()]} : null; }")
+    got = got if isinstance(got, dict) else {}
+    return {"webgl_context_losses": list(got.get("contextLost", [])),
+            "frame_stalls": [list(x) for x in got.get("frameStalls", [])],
+            "main_thread_stalls": [list(x) for x in got.get("mainStalls", [])],
+            "stale_warnings": [list(x) for x in got.get("staleWarnings", [])]}
+
 
 _FRAME_LATENCY_JS = """() => new Promise(r => { const t = performance.now();
   requestAnimationFrame(() => r(performance.now() - t)); })"""
@@ -145,9 +198,11 @@ def _one_run(chromium: Any, ex: dict[str, str], clicks: int, scene_hz: float, vi
     app = ConsoleApp(worker, scene_stream_hz=scene_hz).start()
     trials: list[dict[str, Any]] = []
     warm_ms: float | None = None
-    context_losses: list[float] = []
+    watched: dict[str, list[Any]] = {"webgl_context_losses": [], "frame_stalls": [], "main_thread_stalls": [],
+                                     "stale_warnings": []}
     emergency: dict[str, Any] | None = None
     ended_early = ""
+    clicks_from_ms: float | None = None
     try:
         for req in guided_requests(scenario):
             worker.submit(req)
@@ -171,6 +226,7 @@ def _one_run(chromium: Any, ex: dict[str, str], clicks: int, scene_hz: float, vi
             # pausing. At least settle_ms, then until the page's frames come promptly again.
             page.wait_for_timeout(float(ex.get("settle_ms", 6000)))
             warm_ms = _wait_prompt_frames(page)
+            clicks_from_ms = 1000.0 * time.time()
             for i in range(clicks):
                 kind = "pause" if i % 2 == 0 else "resume"
                 if worker.state is not (State.TRACKING if kind == "pause" else State.PAUSED):
@@ -208,15 +264,15 @@ def _one_run(chromium: Any, ex: dict[str, str], clicks: int, scene_hz: float, vi
                              "worker_ms": None if t_em is None else 1000.0 * t_em - t0}
         finally:
             with contextlib.suppress(Exception):
-                context_losses = list(page.evaluate("() => window.__needleContextLost || []"))
+                watched = page_watch(page)
             page.close()
     finally:
         app.stop()
         worker.stop()
         release()
     return {"trials": trials, "emergency": emergency, "ended_early": ended_early, "page_settle_ms": warm_ms,
-            "outcome": getattr(procedure, "outcome", None), "webgl_context_losses": context_losses,
-            "page_errors": errors[:20]}
+            "outcome": getattr(procedure, "outcome", None), **watched, "page_errors": errors[:20],
+            "clicks_from_unix_ms": clicks_from_ms}
 
 
 def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
@@ -257,6 +313,12 @@ def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
     summary["stale_badge_clicks"] = sum(1 for t in trials if t["state_ms"] is not None and t["worker_ms"] is not None
                                         and t["state_ms"] - t["worker_ms"] > 5000.0)
     summary["webgl_context_losses"] = sum(len(r["webgl_context_losses"]) for r in per_run)
+    # while clicking (the page's first frames are slow: the run's lists have those too)
+    for key in ("frame_stalls", "main_thread_stalls", "stale_warnings"):
+        during = [ms for r in per_run for t_end, ms in r[key]
+                  if r["clicks_from_unix_ms"] is not None and t_end - ms >= r["clicks_from_unix_ms"]]
+        summary[key] = len(during)
+        summary[f"{key}_ms_max"] = max(during, default=None)
     summary["page_errors"] = sum(len(r["page_errors"]) for r in per_run)
     summary["procedure_ended_before_all_clicks"] = [r["ended_early"] for r in per_run]
     summary["procedure_outcome"] = [r["outcome"] for r in per_run]
