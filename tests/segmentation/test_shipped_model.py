@@ -97,3 +97,44 @@ def test_classical_baseline_has_the_same_interface(fresh: list[SyntheticSlice]) 
     dets = base.segment(s.image.astype(np.float64), s.kind)
     assert all(d.mask.shape == s.image.shape and 0.0 <= d.score <= 1.0 for d in dets)
     assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
+
+
+def test_a_window_gives_the_whole_slices_probability_inside_it(seg: NeedleSegmenter,
+                                                               fresh: list[SyntheticSlice]) -> None:
+    """Only the window (and its context) goes through the network; inside it the map is the whole slice's,
+    outside it 0, and the needle's detection is the same mask. Windows at odd offsets (off the pooling grid)."""
+    checked = 0
+    for s in fresh:
+        if not s.mask.any():
+            continue
+        v, u = np.nonzero(s.mask)
+        win = (int(v.min()) - 13, int(v.max()) + 14, int(u.min()) - 11, int(u.max()) + 12)
+        full = seg.probability(s.image, s.kind)
+        part = seg.probability(s.image, s.kind, window=win)
+        r0, r1, c0, c1 = max(win[0], 0), min(win[1], 192), max(win[2], 0), min(win[3], 192)
+        assert np.abs(part[r0:r1, c0:c1] - full[r0:r1, c0:c1]).max() < 0.05
+        outside = np.ones(full.shape, bool)
+        outside[r0:r1, c0:c1] = False
+        assert not part[outside].any()
+        whole = seg.segment(s.image, s.kind)
+        windowed = seg.segment(s.image, s.kind, window=win)
+        best_whole = max((_iou(d.mask, s.mask) for d in whole), default=0.0)
+        best_window = max((_iou(d.mask, s.mask) for d in windowed), default=0.0)
+        assert abs(best_whole - best_window) < 0.05, (best_whole, best_window)
+        assert all(not d.mask[outside].any() for d in windowed)
+        checked += 1
+    assert checked >= 20
+    with pytest.raises(ValueError, match="outside"):
+        seg.probability(fresh[0].image, "axial", window=(500, 600, 0, 10))
+
+
+def test_the_classical_baseline_keeps_only_what_lies_in_the_window(fresh: list[SyntheticSlice]) -> None:
+    base = load_segmenter("classical")
+    s = next(s for s in fresh if s.kind == "refined" and s.mask.any())
+    whole = base.segment(s.image, s.kind)
+    assert len(whole) >= 2  # the baseline finds dark tissue too
+    u0, v0, u1, v1 = whole[0].bbox_pixel
+    win = (v0, v1 + 1, u0, u1 + 1)
+    windowed = base.segment(s.image, s.kind, window=win)
+    assert windowed and np.array_equal(windowed[0].mask, whole[0].mask)
+    assert all(d.mask[v0:v1 + 1, u0:u1 + 1].sum() == d.area_px for d in windowed)

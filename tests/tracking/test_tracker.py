@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from tracker_core.localization import NeedlePrior, TipOffsetTable
+from tracker_core.segmentation import Detection
 from tracker_core.tracking import (
     Acquisition,
     AxisEvent,
     EstimateEvent,
     MissEvent,
+    NeedleLine,
     ThreeSliceTracker,
     TrackerConfig,
     TrackerError,
@@ -517,3 +519,80 @@ def test_the_tip_reference_holds_across_a_re_orientation() -> None:
     ev = _track_to_estimate(trk, world)
     assert ev.estimate.tip_source == "kinematics"
     assert abs(float((ev.estimate.tip_patient - world.tip) @ world.direction)) < 1.0
+
+
+class WindowedThresholdSegmenter(ThresholdSegmenter):
+    """ThresholdSegmenter that takes a ``window`` (as tracker_core.segmentation's does) and records it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.windows: list[tuple[str, tuple[int, int, int, int] | None]] = []
+
+    def segment(self, image: np.ndarray, kind: str,  # type: ignore[override]
+                window: tuple[int, int, int, int] | None = None) -> list[Detection]:
+        self.windows.append((kind, window))
+        if window is None:
+            return super().segment(image, kind)
+        r0, r1, c0, c1 = window
+        only = np.ones_like(np.asarray(image))
+        only[r0:r1, c0:c1] = np.asarray(image)[r0:r1, c0:c1]
+        return super().segment(only, kind)
+
+
+def _estimates(seg: ThresholdSegmenter, frames: int = 9) -> list[EstimateEvent]:
+    world = World([40.0, 10.0, -5.0], [-1.0, 0.3, 0.4], 45.0, seed=4)
+    world.blobs = ((world.tip + np.array([30.0, 25.0, 0.0]), 4.0),)  # a dark distractor away from the needle
+    trk = ThreeSliceTracker(seg, tip_offset=ZERO, prior=_fk_prior(world, 3.0, 3.0))
+    out = []
+    for _ in range(frames):
+        _, ev = _step(trk, world)
+        if isinstance(ev, EstimateEvent):
+            out.append(ev)
+    return out
+
+
+def test_a_segmenter_that_takes_a_window_sees_only_the_predicted_needles_neighbourhood() -> None:
+    """The tracker hands such a segmenter the ROI's window of each slice: the window holds the true needle
+    (its crossing, or the whole needle in the refined slice) with room to spare, is a fraction of the slice,
+    and the estimates are the same as from whole slices."""
+    windowed, whole = WindowedThresholdSegmenter(), ThresholdSegmenter()
+    got, ref = _estimates(windowed), _estimates(whole)
+    assert len(got) == len(ref) >= 3
+    for a, b in zip(got, ref, strict=True):
+        assert np.allclose(a.estimate.tip_patient, b.estimate.tip_patient, atol=1e-9)
+        assert np.allclose(a.estimate.axis_patient, b.estimate.axis_patient, atol=1e-9)
+    kinds = [k for k, _ in windowed.windows]
+    assert "axial" in kinds and "refined" in kinds
+    for kind, win in windowed.windows:
+        assert win is not None, kind
+        r0, r1, c0, c1 = win
+        assert (r1 - r0) * (c1 - c0) < 0.75 * 192 * 192, (kind, win)
+    # a segmenter without the keyword is called as before, on whole slices
+    assert whole.calls and all(k in ("axial", "refined") for k in whole.calls)
+
+
+def test_roi_window_holds_the_predicted_crossing_and_needle_with_twice_the_margin() -> None:
+    from tracker_core.geometry import SlicePose
+    from tracker_core.tracking.roi_gate import pixel_of, roi_window
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        d = unit(rng.normal(size=3))
+        entry = rng.uniform(-20, 20, size=3)
+        needle = NeedleLine(entry, d, 40.0)
+        # an axial slice across the needle at 25 mm, and a refined slice containing it
+        c = needle.point_at(25.0)
+        p = unit(np.cross(d, [0.3, 0.9, 0.1]))
+        cross = SlicePose(c, d, p, np.cross(d, p))
+        T = cross.T_patient_pixel((192, 192), (1.5, 1.5))
+        r0, r1, c0, c1 = roi_window(T, (192, 192), needle, "axial", 10.0)  # type: ignore[misc]
+        u, v = pixel_of(T, c[None, :])[0]
+        assert c0 + 13 <= u <= c1 - 13 and r0 + 13 <= v <= r1 - 13  # 2 × 10 mm = 13.3 px each side
+        inplane = SlicePose(needle.point_at(20.0), np.cross(d, p), d, p)
+        T = inplane.T_patient_pixel((192, 192), (1.5, 1.5))
+        r0, r1, c0, c1 = roi_window(T, (192, 192), needle, "refined", 10.0)  # type: ignore[misc]
+        for s in (-10.0, 50.0):  # the needle extended by the margin at both ends
+            u, v = pixel_of(T, needle.point_at(s)[None, :])[0]
+            assert max(c0, 0) <= u <= min(c1, 192) and max(r0, 0) <= v <= min(r1, 192)
+        # a needle lying in an "axial" slice's plane: no window (the whole slice)
+        assert roi_window(T, (192, 192), needle, "axial", 10.0) is None

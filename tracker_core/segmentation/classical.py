@@ -79,8 +79,11 @@ class ClassicalSegmenter:
         return out
 
     def segment(self, image: object, kind: str, roi: RegionOfInterest | None = None,
-                threshold: float | None = None) -> list[Detection]:
-        """Detections, best first. ``threshold`` overrides the absolute top-hat threshold."""
+                threshold: float | None = None,
+                window: tuple[int, int, int, int] | None = None) -> list[Detection]:
+        """Detections, best first. ``threshold`` overrides the absolute top-hat threshold; ``window``
+        ``(row_start, row_stop, col_start, col_stop)`` keeps only what lies inside it (the whole slice is still
+        filtered: its threshold comes from the whole response)."""
         p = self.params[check_kind(kind)]
         bth = self.response(image, kind)
         med = float(np.median(bth))
@@ -90,6 +93,11 @@ class ClassicalSegmenter:
         fg = ndimage.binary_opening(fg, structure=np.ones((2, 2), bool))
         fg = ndimage.binary_closing(fg, structure=np.ones((3, 3), bool))
         fg = ndimage.binary_fill_holes(fg)
+        if window is not None:
+            r0, r1, c0, c1 = (max(int(v), 0) for v in window)
+            inside = np.zeros_like(fg)
+            inside[r0:r1, c0:c1] = True
+            fg &= inside
         # Score map: response relative to twice the threshold, so a score of 0.5 sits at the threshold.
         score_map = np.where(fg, np.clip(bth / (2.0 * thr), 0.0, 1.0), 0.0)
         dets = instances_from_probability(np.where(fg, np.maximum(score_map, 0.5001), 0.0), kind, threshold=0.5,

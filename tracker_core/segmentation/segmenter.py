@@ -39,6 +39,14 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "static" / "models" / "n
 #: Threads torch uses for inference unless told otherwise (the target machine has 2 cores).
 DEFAULT_THREADS = 2
 
+#: ``(row_start, row_stop, col_start, col_stop)`` of a slice, half-open, in pixels.
+Window = tuple[int, int, int, int]
+
+#: Context (px) around a window that goes through the network with it: the U-Net's output at a pixel depends
+#: on its input up to ~ this far (measured on the validation split, with the crop on the pooling grid: 16 px
+#: changed the mask at up to 53 pixels of 68 slices, 24 px at 8, 32 px at none (|Δp| ≤ 0.025), 48 px nothing).
+WINDOW_CONTEXT_PX = 32
+
 
 @runtime_checkable
 class Segmenter(Protocol):
@@ -47,7 +55,8 @@ class Segmenter(Protocol):
     name: str
 
     def segment(self, image: object, kind: str, roi: RegionOfInterest | None = None,
-                threshold: float | None = None) -> list[Detection]: ...
+                threshold: float | None = None,
+                window: tuple[int, int, int, int] | None = None) -> list[Detection]: ...
 
 
 def _fuse(model: NeedleUNet) -> nn.Module:
@@ -94,10 +103,31 @@ class NeedleSegmenter:
         # A fused copy: the caller's model (e.g. the one being trained) is left as it is.
         self._net = _fuse(copy.deepcopy(model)).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
-    def probability(self, image: object, kind: str) -> NDArray[np.float32]:
-        """Per-pixel needle probability (rows, columns) for ``kind``; the image may be any numeric dtype."""
+    def window_box(self, shape: tuple[int, int], window: Window) -> tuple[int, int, int, int]:
+        """The part of an image of ``shape`` that goes through the network for ``window``: the window
+        clipped to the image, grown by :data:`WINDOW_CONTEXT_PX` and started on the network's pooling grid
+        (a multiple of ``config.multiple``), as ``(row_start, row_stop, col_start, col_stop)``."""
+        h, w = shape
+        r0, r1, c0, c1 = (int(v) for v in window)
+        r0, r1, c0, c1 = max(r0, 0), min(r1, h), max(c0, 0), min(c1, w)
+        if r0 >= r1 or c0 >= c1:
+            raise ValueError(f"window {tuple(window)} lies outside the {h}×{w} image")
+        m, ctx = self.config.multiple, WINDOW_CONTEXT_PX
+        return (max(r0 - ctx, 0) // m * m, min(r1 + ctx, h), max(c0 - ctx, 0) // m * m, min(c1 + ctx, w))
+
+    def probability(self, image: object, kind: str, window: Window | None = None) -> NDArray[np.float32]:
+        """Per-pixel needle probability (rows, columns) for ``kind``; the image may be any numeric dtype.
+
+        ``window`` ``(row_start, row_stop, col_start, col_stop)``: only that part of the slice (with the context
+        :meth:`window_box` adds) goes through the network, after the whole image is normalised; the map keeps
+        the image's shape and is 0 outside the window. Inside it, it equals the whole image's (to |Δp| ≤ 0.03 on
+        the validation split; tested)."""
         ch = KIND_CHANNEL[check_kind(kind)]
         x = normalize_image(image)
+        full_h, full_w = x.shape
+        box = None if window is None else self.window_box((full_h, full_w), window)
+        if box is not None:
+            x = x[box[0]:box[1], box[2]:box[3]]
         h, w = x.shape
         m = self.config.multiple
         ph, pw = (-h) % m, (-w) % m
@@ -107,12 +137,20 @@ class NeedleSegmenter:
         with torch.inference_mode():
             logits = self._net(t)[0, ch, :h, :w]
             prob = torch.sigmoid(logits).numpy().astype(np.float32)
-        return prob
+        if box is None or window is None:
+            return prob
+        out = np.zeros((full_h, full_w), dtype=np.float32)
+        r0, r1, c0, c1 = (int(v) for v in window)
+        r0, c0 = max(r0, 0), max(c0, 0)
+        out[r0:r1, c0:c1] = prob[r0 - box[0]:r1 - box[0], c0 - box[2]:c1 - box[2]]
+        return out
 
     def segment(self, image: object, kind: str, roi: RegionOfInterest | None = None,
-                threshold: float | None = None) -> list[Detection]:
-        """Needle detections in ``image`` for ``kind``, best first (see module doc)."""
-        prob = self.probability(image, kind)
+                threshold: float | None = None, window: Window | None = None) -> list[Detection]:
+        """Needle detections in ``image`` for ``kind``, best first (see module doc); with ``window`` only
+        inside it (see :meth:`probability`: the caller's region of interest, e.g. where the kinematics put
+        the needle, at a fraction of the cost of the whole slice)."""
+        prob = self.probability(image, kind, window)
         thr = self.kind_thresholds.get(kind, self.threshold) if threshold is None else threshold
         dets = instances_from_probability(prob, kind, thr, self.kind_min_area_px.get(kind, self.min_area_px),
                                           self.group_px)

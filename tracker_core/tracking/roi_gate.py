@@ -53,6 +53,40 @@ def distance_to_segment(P: FloatArray, a: FloatArray, b: FloatArray) -> FloatArr
     return out
 
 
+def pixel_of(T_patient_pixel: FloatArray, P: FloatArray) -> FloatArray:
+    """Pixel ``(u, v)`` (column, row) of patient points ``P`` ``(N, 3)`` projected onto the slice plane."""
+    A = T_patient_pixel[:3, :2]
+    uv, *_ = np.linalg.lstsq(A, (np.atleast_2d(P) - T_patient_pixel[:3, 3]).T, rcond=None)
+    out: FloatArray = np.asarray(uv.T, dtype=np.float64)
+    return out
+
+
+def roi_window(T_patient_pixel: FloatArray, shape: tuple[int, int], needle: NeedleLine, kind: str,
+               margin_mm: float) -> tuple[int, int, int, int] | None:
+    """The part of a slice the segmenter needs to see for the ROI gate: the box ``(row_start, row_stop,
+    col_start, col_stop)`` around where the predicted needle crosses the slice (``"axial"``) or around the
+    predicted needle extended by ``margin_mm`` at both ends (``"refined"``), grown by twice ``margin_mm`` (so a
+    detection the gate keeps lies inside it, whole). None (the whole slice) when the needle runs within 5° of an
+    axial slice's plane."""
+    if kind == "axial":
+        p = line_plane_intersection(needle, T_patient_pixel)
+        if p is None:
+            return None
+        pts = p[None, :]
+    else:
+        pts = np.stack([needle.point_at(-margin_mm), needle.point_at(needle.depth_mm + margin_mm)])
+    uv = pixel_of(T_patient_pixel, pts)
+    spacing = min(float(np.linalg.norm(T_patient_pixel[:3, 0])), float(np.linalg.norm(T_patient_pixel[:3, 1])))
+    grow = 2.0 * margin_mm / spacing
+    h, w = shape
+    c0, c1 = int(np.floor(uv[:, 0].min() - grow)), int(np.ceil(uv[:, 0].max() + grow)) + 1
+    r0, r1 = int(np.floor(uv[:, 1].min() - grow)), int(np.ceil(uv[:, 1].max() + grow)) + 1
+    r0, r1, c0, c1 = max(r0, 0), min(r1, h), max(c0, 0), min(c1, w)
+    if r0 >= r1 or c0 >= c1:
+        return None  # the prediction lies off this slice: let the segmenter see all of it
+    return r0, r1, c0, c1
+
+
 def gate_cross_section(detections: Sequence[DetectionLike], T_patient_pixel: FloatArray, needle: NeedleLine,
                        margin_mm: float) -> tuple[DetectionLike, FloatArray] | None:
     """The detection within ``margin_mm`` of the predicted crossing that best combines score and closeness

@@ -20,6 +20,7 @@ is processed (a frame acquired with a plan one slot old is still used correctly)
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal, Protocol
@@ -38,7 +39,7 @@ from tracker_core.localization import (
 
 from .axis_estimate import AxisEstimate, CrossSectionObservation, CrossSectionPurpose, axis_from_cross_sections
 from .movement import Movement, MovementConfig, analyse_movement
-from .roi_gate import DetectionLike, gate_cross_section, gate_refined
+from .roi_gate import DetectionLike, gate_cross_section, gate_refined, roi_window
 from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner, plane_contains_line
 
 Purpose = Literal["entry", "tip", "refined", "search"]
@@ -82,6 +83,11 @@ class TrackerConfig:
     roi_margin_mm: float = 15.0
     """Detections farther than this from the predicted needle are dropped (ROI gating)."""
     roi_min_inside_fraction: float = 0.5
+    segment_window: bool = True
+    """Run the segmenter only on the part of each slice the ROI gate can keep a detection from (``roi_window``:
+    the predicted needle's neighbourhood, twice ``roi_margin_mm``) when the segmenter takes a ``window``
+    (``tracker_core.segmentation`` does: the same detections there at a fraction of the cost); else the whole
+    slice."""
     whole_fraction: float = 0.6
     """The refined mask must span this fraction of the predicted needle, else it is "not seen whole"."""
     min_whole_check_mm: float = 15.0
@@ -214,6 +220,11 @@ class ThreeSliceTracker:
             raise TrackerError("segmenter must have a segment(image, kind) method")
         self.segmenter = segmenter
         self.config = config or TrackerConfig()
+        try:
+            takes_window = "window" in inspect.signature(segmenter.segment).parameters
+        except (TypeError, ValueError):
+            takes_window = False
+        self._windowed = bool(self.config.segment_window and takes_window)
         self.planner = SlicePlanner(self.config.planner)
         self.tip_offset = tip_offset
         self._b0 = np.asarray(self.config.b0_patient, dtype=np.float64)
@@ -390,7 +401,7 @@ class ThreeSliceTracker:
                           t: float) -> TrackerEvent | None:
         self._done(purpose, t=t)
         needle = self.predicted_needle()
-        dets = self.segmenter.segment(img, "axial")
+        dets = self._segment(img, T, needle, "axial")
         hit = gate_cross_section(dets, T, needle, self.config.roi_margin_mm)
         if hit is None:
             why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
@@ -416,6 +427,16 @@ class ThreeSliceTracker:
         self._misses = 0
         return AxisEvent(ax, t)
 
+    def _segment(self, img: NDArray[np.generic], T: FloatArray, needle: NeedleLine, kind: str
+                 ) -> Sequence[DetectionLike]:
+        """The segmenter's detections of ``kind``, from the ROI's window of the slice where it takes one."""
+        if not self._windowed or img.ndim != 2:
+            return self.segmenter.segment(img, kind)
+        win = roi_window(T, (int(img.shape[0]), int(img.shape[1])), needle, kind, self.config.roi_margin_mm)
+        if win is None:
+            return self.segmenter.segment(img, kind)
+        return self.segmenter.segment(img, kind, window=win)  # type: ignore[call-arg]  # (checked at init)
+
     def _fuse_with_prior(self, ax: AxisEstimate) -> AxisEstimate:
         """Inverse-variance blend of the cross-section direction with the prior's (small-angle model).
 
@@ -439,7 +460,7 @@ class ThreeSliceTracker:
 
     def _locate(self, img: NDArray[np.generic], T: FloatArray) -> tuple[NeedleEstimate | None, str]:
         needle = self.predicted_needle()
-        dets = self.segmenter.segment(img, "refined")
+        dets = self._segment(img, T, needle, "refined")
         det = gate_refined(dets, T, needle, self.config.roi_margin_mm, self.config.roi_min_inside_fraction)
         if det is None:
             why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
