@@ -25,7 +25,19 @@ def _free_port() -> int:
 class SimSuiteProcess:
     """Starts ``needle-console sim world`` on free loopback ports and reads its endpoints."""
 
-    def __init__(self, scenario: Path | None = None, *, start_timeout_s: float = 60.0) -> None:
+    def __init__(self, scenario: Path | None = None, *, start_timeout_s: float = 60.0,
+                 cpus: frozenset[int] | None = None) -> None:
+        """``cpus``: the CPUs the child may run on (Linux ``sched_setaffinity``, inherited by all its threads),
+        e.g. to keep the simulated scanner off the console's core the way a real scanner is another computer;
+        ``None`` leaves it to the OS."""
+        if cpus is not None:
+            if not hasattr(os, "sched_setaffinity"):
+                raise RuntimeError("SimSuiteProcess: cpus= needs os.sched_setaffinity (Linux)")
+            allowed = os.sched_getaffinity(0)
+            if not cpus or not set(cpus) <= allowed:
+                raise ValueError(f"SimSuiteProcess: cpus {sorted(cpus)} not a non-empty subset of this "
+                                 f"process's CPUs {sorted(allowed)}")
+        self.cpus = cpus
         self.scenario = scenario
         self.start_timeout_s = start_timeout_s
         self._dir = tempfile.TemporaryDirectory(prefix="needle-sim-")
@@ -43,8 +55,10 @@ class SimSuiteProcess:
                "--parent-pid", str(os.getpid())]
         if self.scenario is not None:
             cmd += ["--scenario", str(self.scenario)]
+        cpus = self.cpus
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                                     preexec_fn=None if cpus is None else lambda: os.sched_setaffinity(0, cpus))
         deadline = time.monotonic() + self.start_timeout_s
         lines: list[str] = []
         assert self.proc.stdout is not None

@@ -151,3 +151,25 @@ def test_frames_are_rendered_with_the_robots_real_needle(tmp_path: Path) -> None
             c.stop()
         finally:
             c.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux CPU affinity and 2 CPUs")
+def test_the_suite_in_a_child_process_can_be_kept_on_a_cpu_of_its_own() -> None:
+    """``SimSuiteProcess(cpus=...)`` (bench timing ``suite=pinned``): the child and every thread it starts run
+    only there; this process keeps its own CPUs; a set that is not this process's is refused before starting."""
+    from console.sim_process import SimSuiteProcess
+
+    mine = os.sched_getaffinity(0)
+    last = frozenset({max(mine)})
+    with pytest.raises(ValueError, match="subset"):
+        SimSuiteProcess(cpus=frozenset({max(mine) + 64}))
+    proc = SimSuiteProcess(cpus=last).start()
+    try:
+        assert proc.proc is not None
+        tids = [int(t) for t in os.listdir(f"/proc/{proc.proc.pid}/task")]
+        assert len(tids) > 1  # its servers' threads, started after the affinity was set
+        assert all(os.sched_getaffinity(t) == last for t in tids)
+        assert os.sched_getaffinity(0) == mine
+    finally:
+        proc.stop()
