@@ -19,8 +19,8 @@ the worst run's).
 Per run the page is watched for lost WebGL contexts, script errors, frames that came > 1 s after being asked for
 (``frame_stalls``), > 1 s gaps of its main thread (``main_thread_stalls``) and the console's own "DISPLAY NOT
 UPDATING" warning shown (``stale_warnings``), counted from the first click (the run's lists have them all);
-``stale_badge_clicks`` counts clicks
-whose badge came more than 5 s after the worker's state change (the page applied nothing meanwhile).
+``stale_badge_clicks`` counts clicks whose badge came more than 5 s after the worker's state change (the page
+applied nothing meanwhile).
 
 KEY=VALUE extras: ``clicks`` (24; 4 with ``--quick``: per run, as far as the procedure lasts), ``runs`` (1:
 procedures one after the other, each on a fresh suite and console, their clicks pooled), ``scene_hz`` (the

@@ -120,8 +120,8 @@ class NeedleSegmenter:
 
         ``window`` ``(row_start, row_stop, col_start, col_stop)``: only that part of the slice (with the context
         :meth:`window_box` adds) goes through the network, after the whole image is normalised; the map keeps
-        the image's shape and is 0 outside the window. Inside it, it equals the whole image's (to |Δp| ≤ 0.03 on
-        the validation split; tested)."""
+        the image's shape and is 0 outside the window. Inside it, it equals the whole image's (measured: |Δp| ≤
+        0.025 on the validation split; the tests allow 0.05)."""
         ch = KIND_CHANNEL[check_kind(kind)]
         x = normalize_image(image)
         full_h, full_w = x.shape
@@ -141,7 +141,7 @@ class NeedleSegmenter:
             return prob
         out = np.zeros((full_h, full_w), dtype=np.float32)
         r0, r1, c0, c1 = (int(v) for v in window)
-        r0, c0 = max(r0, 0), max(c0, 0)
+        r0, r1, c0, c1 = max(r0, 0), min(r1, full_h), max(c0, 0), min(c1, full_w)
         out[r0:r1, c0:c1] = prob[r0 - box[0]:r1 - box[0], c0 - box[2]:c1 - box[2]]
         return out
 
