@@ -48,3 +48,20 @@ def open_console(browser: Any, url: str, width: int = 1600, height: int = 1000) 
         except Exception:
             pass
     return page
+
+
+@pytest.fixture()
+def console() -> Iterator[tuple[Any, Any]]:
+    """The console on the procedure double (tests/browser/procedure_double.py), started and stopped."""
+    from console.ui import ConsoleApp
+    from console.worker import ProcedureWorker
+
+    from .procedure_double import ProcedureDouble
+
+    worker = ProcedureWorker(ProcedureDouble(seed=1)).start()
+    app = ConsoleApp(worker).start()
+    try:
+        yield app, worker
+    finally:
+        app.stop()
+        worker.stop()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -14,20 +13,8 @@ from console.worker import ProcedureWorker, State
 
 from .conftest import open_console
 from .helpers import canvas_box, click_button, wait_state
-from .procedure_double import ProcedureDouble
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
-
-
-@pytest.fixture()
-def console() -> Iterator[tuple[ConsoleApp, ProcedureWorker]]:
-    worker = ProcedureWorker(ProcedureDouble(seed=1)).start()
-    app = ConsoleApp(worker).start()
-    try:
-        yield app, worker
-    finally:
-        app.stop()
-        worker.stop()
 
 
 def _focus_viewer(page: Any) -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -15,24 +14,12 @@ from console.ui import ConsoleApp
 from console.worker import ProcedureWorker
 
 from .conftest import open_console
-from .procedure_double import ProcedureDouble
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(180)]
 
 _WARNING_VISIBLE = ("() => { const w = document.querySelector('#display-live .stale-warning');"
                     " return w !== null && getComputedStyle(w).visibility === 'visible'"
                     " && getComputedStyle(w).opacity === '1'; }")
-
-
-@pytest.fixture()
-def console() -> Iterator[tuple[ConsoleApp, ProcedureWorker]]:
-    worker = ProcedureWorker(ProcedureDouble(seed=3)).start()
-    app = ConsoleApp(worker).start()
-    try:
-        yield app, worker
-    finally:
-        app.stop()
-        worker.stop()
 
 
 def _beat(page: Any) -> int:
