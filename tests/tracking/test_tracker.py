@@ -591,8 +591,11 @@ def test_roi_window_holds_the_predicted_crossing_and_needle_with_twice_the_margi
         inplane = SlicePose(needle.point_at(20.0), np.cross(d, p), d, p)
         T = inplane.T_patient_pixel((192, 192), (1.5, 1.5))
         r0, r1, c0, c1 = roi_window(T, (192, 192), needle, "refined", 10.0)  # type: ignore[misc]
-        for s in (-10.0, 50.0):  # the needle extended by the margin at both ends
+        for s in (-10.0, 50.0):  # the needle extended by the margin at both ends, with 2 × margin around it
             u, v = pixel_of(T, needle.point_at(s)[None, :])[0]
-            assert max(c0, 0) <= u <= min(c1, 192) and max(r0, 0) <= v <= min(r1, 192)
+            assert c0 == 0 or u - c0 >= 13, (u, c0)  # (unless the window reaches the slice's edge)
+            assert c1 == 192 or c1 - u >= 13, (u, c1)
+            assert r0 == 0 or v - r0 >= 13, (v, r0)
+            assert r1 == 192 or r1 - v >= 13, (v, r1)
         # a needle lying in an "axial" slice's plane: no window (the whole slice)
         assert roi_window(T, (192, 192), needle, "axial", 10.0) is None
