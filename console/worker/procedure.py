@@ -548,10 +548,18 @@ class BiopsyProcedure:
             movement=out.movement.kind if out.movement is not None else "first",
             tip_to_target_mm=float(np.linalg.norm(self.target_patient - tip)), processing_ms=proc_ms,
             update_period_s=period, refined_only=out.path == "refined_only", cycle_s=float(out.cycle_s),
-            tip_source=est.tip_source)
+            tip_source=est.tip_source, plane_from_prior=out.plane_from_prior)
         self.last_estimate = event
         ctx.publish(event)
         if not c.act_on_estimates:
+            return
+        if out.plane_from_prior:
+            # Seen in a plane planned from the kinematics alone, before any image axis since the guide last moved:
+            # its direction out of the plane is the prior's (EstimateEvent.plane_from_prior). Hold the needle still
+            # for the cross-sections, which come next.
+            self._act(ctx, CorrectionPlan("hold", "estimate from a plane planned from the kinematics alone: "
+                                                  "waiting for the cross-sections' axis", None, None, False,
+                                          float("nan"), float("nan")))
             return
         js = links.robot.joint_state
         if js is None:

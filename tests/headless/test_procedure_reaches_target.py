@@ -25,6 +25,12 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     records = read_log(log)
     assert rep["n_updates"] >= 1 and any(r["event"] == "CorrectionApplied" for r in records)
     assert records[-1]["event"] == "ProcedureEnded" and records[-1]["outcome"] == rep["outcome"]
+    # No steering on an estimate seen in a plane planned from the kinematics alone (after a re-orientation, before
+    # the cross-sections' axis): the correction that follows it is a hold.
+    for i, r in enumerate(records):
+        if r["event"] == "NeedleEstimate" and r["plane_from_prior"]:
+            after = next(x for x in records[i + 1:] if x["event"] in ("CorrectionApplied", "ProcedureEnded"))
+            assert after["event"] == "ProcedureEnded" or after["action"] == "hold", after
     if rep["reached_target"]:
         assert rep["truth_tip_in_lesion"], rep
         assert rep["final_tip_error_mm"] < 5.0, rep

@@ -599,3 +599,37 @@ def test_roi_window_holds_the_predicted_crossing_and_needle_with_twice_the_margi
             assert r1 == 192 or r1 - v >= 13, (v, r1)
         # a needle lying in an "axial" slice's plane: no window (the whole slice)
         assert roi_window(T, (192, 192), needle, "axial", 10.0) is None
+
+
+def _axis_error_deg(ev: EstimateEvent, world: World) -> float:
+    c = abs(float(ev.estimate.axis_patient @ world.direction))
+    return float(np.degrees(np.arccos(min(c, 1.0))))
+
+
+def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_plane_from_prior() -> None:
+    """After a re-orientation the first refined frame is in a plane planned from the FK alone: one oblique slice
+    does not see the needle's direction out of that plane, so the estimate keeps the FK's error there and is
+    flagged (the console does not steer on it); once the cross-sections gave an axis, estimates are not."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 45.0, seed=7)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=1), tip_offset=ZERO,
+                            prior=_fk_prior(world, 0.0, 0.0))
+    first = _track_to_estimate(trk, world)
+    assert first.path == "full" and not first.interim and not first.plane_from_prior
+    # The guide moved and lost steps on the way: the FK is now 1.5 mm and 4° off the real needle.
+    trk.update_prior(_fk_prior(world, 1.5, 4.0), guide_moved=True)
+    acqs = trk.next_acquisitions()
+    assert [a.purpose for a in acqs] == ["entry", "tip", "refined"]
+    refined_group = trk.config.refined_group
+    in_flight = acqs[2]  # the refined slice the scanner started before the cross-sections are read
+    img, T, t = world.acquire(in_flight)
+    early = trk.on_frame(refined_group, img, T, t)
+    assert isinstance(early, EstimateEvent) and early.interim and early.plane_from_prior
+    for a in acqs[:2]:
+        img, T, t = world.acquire(a)
+        trk.on_frame(a.group, img, T, t)
+    assert trk.axis is not None
+    img, T, t = world.acquire(in_flight)
+    later = trk.on_frame(refined_group, img, T, t)
+    assert isinstance(later, EstimateEvent) and not later.plane_from_prior
+    # The same plane, read with the cross-sections' axis: the FK's error out of the plane is gone.
+    assert _axis_error_deg(early, world) > 2.0 * _axis_error_deg(later, world)

@@ -179,6 +179,11 @@ class EstimateEvent:
     interim: bool = False
     """A refined-only estimate from a frame that arrived during a full update before that update's
     cross-sections had re-planned its plane (the full update is still pending; ``path`` is "refined_only")."""
+    plane_from_prior: bool = False
+    """An interim estimate with no image axis since the last reset (the start, or the guide moved): its plane
+    was planned from the kinematic prior alone, and the needle's direction out of that plane, which one oblique
+    slice cannot see, is the prior's. After a re-orientation that lost steps it is off by the lost steps and
+    biased towards the planned line (the line through the target): not a basis for steering."""
     kind: Literal["estimate"] = "estimate"
 
 
@@ -604,7 +609,7 @@ class ThreeSliceTracker:
         prev = self._estimate
         mv = analyse_movement(prev, est, self.config.movement) if prev is not None else None
         return EstimateEvent(est, mv, "refined_only", "full", _pose_from_T(T, img.shape[:2]), t, cycle_s=0.0,
-                             interim=True)
+                             interim=True, plane_from_prior=self._axis is None)
 
     def _on_refined(self, img: NDArray[np.generic], T: FloatArray, t: float) -> TrackerEvent:
         path = self._path
