@@ -145,6 +145,11 @@ class ProcedureConfig:
     max_pullbacks: int = 3
     """A needle confirmed beyond the target by more than ``depth_tolerance_mm`` is pulled back along its line
     by the overshoot (no re-orientation); this many times, then ABORTED."""
+    max_prior_plane_holds: int = 4
+    """Estimates seen in a plane planned from the kinematics alone (``EstimateEvent.plane_from_prior``: after a
+    guide move, before the cross-sections gave an axis) the needle is held still for, waiting for that axis;
+    after this many in a row (the cross-sections do not see a needle only just in tissue) the loop acts on them
+    like any other until an axis comes, and waits again after the next guide move."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
@@ -196,6 +201,7 @@ class BiopsyProcedure:
         self.n_retractions = 0
         self._misses = 0
         self._holds = 0
+        self._prior_plane_holds = 0
         self._last_estimate_at: float | None = None
         self._tracking_started_at: float | None = None
         self._frame_wait_since: float | None = None
@@ -553,10 +559,13 @@ class BiopsyProcedure:
         ctx.publish(event)
         if not c.act_on_estimates:
             return
-        if out.plane_from_prior:
+        if not out.plane_from_prior:
+            self._prior_plane_holds = 0
+        elif self._prior_plane_holds < c.max_prior_plane_holds:
             # Seen in a plane planned from the kinematics alone, before any image axis since the guide last moved:
             # its direction out of the plane is the prior's (EstimateEvent.plane_from_prior). Hold the needle still
             # for the cross-sections, which come next.
+            self._prior_plane_holds += 1
             self._act(ctx, CorrectionPlan("hold", "estimate from a plane planned from the kinematics alone: "
                                                   "waiting for the cross-sections' axis", None, None, False,
                                           float("nan"), float("nan")))
@@ -838,6 +847,8 @@ class BiopsyProcedure:
 
     def _after_motion(self, guide_moved: bool = False) -> None:
         self._still_tips.clear()
+        if guide_moved:
+            self._prior_plane_holds = 0
         self._final_looks = 0
         if self.tracker is not None:
             self.tracker.update_prior(self._prior(), guide_moved=guide_moved)

@@ -7,6 +7,7 @@ import pytest
 from console.bench.procedure_runs import run_trial
 from console.scenario import FaultSpec, Scenario
 from console.worker import read_log
+from console.worker.procedure import ProcedureConfig
 
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
@@ -25,10 +26,15 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     records = read_log(log)
     assert rep["n_updates"] >= 1 and any(r["event"] == "CorrectionApplied" for r in records)
     assert records[-1]["event"] == "ProcedureEnded" and records[-1]["outcome"] == rep["outcome"]
-    # No steering on an estimate seen in a plane planned from the kinematics alone (after a re-orientation, before
-    # the cross-sections' axis): the correction that follows it is a hold.
+    # No steering on an estimate seen in a plane planned from the kinematics alone (after a guide move, before the
+    # cross-sections' axis): the correction after each of the first max_prior_plane_holds in a row is a hold.
+    cap = ProcedureConfig().max_prior_plane_holds
+    run = 0
     for i, r in enumerate(records):
-        if r["event"] == "NeedleEstimate" and r["plane_from_prior"]:
+        if r["event"] != "NeedleEstimate":
+            continue
+        run = run + 1 if r["plane_from_prior"] else 0
+        if 0 < run <= cap:
             after = next(x for x in records[i + 1:] if x["event"] in ("CorrectionApplied", "ProcedureEnded"))
             assert after["event"] == "ProcedureEnded" or after["action"] == "hold", after
     if rep["reached_target"]:

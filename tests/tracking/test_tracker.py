@@ -222,11 +222,16 @@ def test_no_needle_in_view_is_a_miss_with_a_reason() -> None:
     world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=5)
     far = NeedlePrior(world.entry + np.array([0.0, 60.0, 0.0]), world.direction, 40.0)
     trk = ThreeSliceTracker(ThresholdSegmenter(), tip_offset=ZERO, prior=far)
-    events = [_step(trk, world)[1] for _ in range(3)]
+    events = []
+    for acq in trk.next_acquisitions():  # one round of a round-robin scanner
+        img, T, t = world.acquire(acq)
+        events.append(trk.on_frame(acq.group, img, T, t))
     assert all(isinstance(e, MissEvent) for e in events)
     assert isinstance(events[2], MissEvent) and events[2].consecutive_misses == 3
-    assert "refined slice" in events[2].reason
+    assert "entry cross-section" in events[0].reason and "refined slice" in events[2].reason
     assert trk.estimate is None and trk.path == "full"
+    # The missed cross-sections are still wanted (the full update cannot complete without them).
+    assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
 
 
 def _tracking_a_still_needle() -> tuple[ThreeSliceTracker, NeedlePrior]:
@@ -633,3 +638,41 @@ def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_
     assert isinstance(later, EstimateEvent) and not later.plane_from_prior
     # The same plane, read with the cross-sections' axis: the FK's error out of the plane is gone.
     assert _axis_error_deg(early, world) > 2.0 * _axis_error_deg(later, world)
+
+
+class BlindAxialSegmenter(ThresholdSegmenter):
+    """Sees nothing in its first ``blind`` cross-sections (a needle only just in tissue), then as usual."""
+
+    def __init__(self, blind: int) -> None:
+        super().__init__()
+        self.blind = blind
+
+    def segment(self, image: np.ndarray, kind: str) -> list[Detection]:
+        if kind == "axial" and self.blind > 0:
+            self.blind -= 1
+            self.calls.append(kind)
+            return []
+        return super().segment(image, kind)
+
+
+@pytest.mark.parametrize("blind", [1, 3])
+def test_a_cross_section_that_misses_is_acquired_again_so_the_full_update_can_complete(blind: int) -> None:
+    """A full update needs both cross-sections: one that saw nothing stays to be acquired (before the refined
+    slice), so the update completes once the needle is seen, instead of waiting for ever while every refined
+    frame gives an interim estimate."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 35.0, seed=8)
+    trk = ThreeSliceTracker(BlindAxialSegmenter(blind), TrackerConfig(), tip_offset=ZERO, prior=_fk_prior(world))
+    misses = 0
+    for _ in range(blind):
+        acq, ev = _step(trk, world)
+        assert acq.purpose == "entry" and isinstance(ev, MissEvent)
+        misses += 1
+        assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+    # A refined frame in flight meanwhile is an interim estimate and leaves the cross-sections to come.
+    img, T, t = world.acquire(trk.next_acquisitions()[2])
+    ev = trk.on_frame(trk.config.refined_group, img, T, t)
+    assert isinstance(ev, EstimateEvent) and ev.interim and ev.plane_from_prior
+    assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+    full = _track_to_estimate(trk, world)
+    assert full.path == "full" and not full.interim and not full.plane_from_prior
+    assert _tip_error(full, world) < 1.5 and trk.axis is not None

@@ -398,6 +398,15 @@ class ThreeSliceTracker:
         if (purpose, idx) in self._pending:
             self._pending.remove((purpose, idx))
 
+    def _retry(self, purpose: CrossSectionPurpose) -> None:
+        """A full update's cross-section that gave nothing is acquired again (its order kept): without it the
+        update cannot complete, and the refined slices would go on being read with no axis."""
+        if self._path != "full" or (purpose, 0) in self._pending:
+            return
+        order = ("entry", "tip", "refined")
+        at = sum(1 for p, _ in self._pending if order.index(p) < order.index(purpose))
+        self._pending.insert(at, (purpose, 0))
+
     def _miss(self, purpose: Purpose, reason: str, t: float, partial: NeedleEstimate | None = None) -> MissEvent:
         self._misses += 1
         return MissEvent(purpose, reason, t, self._misses, partial)
@@ -410,6 +419,7 @@ class ThreeSliceTracker:
         hit = gate_cross_section(dets, T, needle, self.config.roi_margin_mm)
         if hit is None:
             why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
+            self._retry(purpose)
             return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         det, centre = hit
         n, _ = _plane_of(T)
@@ -421,9 +431,11 @@ class ThreeSliceTracker:
         try:
             ax = axis_from_cross_sections(e, tp)
         except LocalizationError as err:
+            self._retry(purpose)
             return self._miss(purpose, f"axis: {err}", t)
         ang = float(np.degrees(np.arccos(np.clip(float(ax.direction_patient @ needle.direction_patient), -1, 1))))
         if ang > self.config.max_axis_disagreement_deg:
+            self._retry(purpose)
             return self._miss(purpose, f"axis from the cross-sections is {ang:.1f}° from the predicted needle "
                                        f"(> {self.config.max_axis_disagreement_deg}°): refused", t)
         ax = self._fuse_with_prior(ax)
