@@ -56,6 +56,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output folder (default static/models; smoke: out/segmentation/smoke)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pos-weight", type=float, default=1.0, help="BCE weight of needle pixels")
+    p.add_argument("--dice", choices=("pooled", "per-image"), default="pooled",
+                   help="soft Dice pooled per kind over the batch, or per slice and averaged")
     p.add_argument("--init", default=None, help="continue training from this weight file (same architecture)")
     p.add_argument("--recalibrate", default=None, metavar="WEIGHTS",
                    help="no training: re-calibrate this weight file's per-kind thresholds / minimum areas on the "
@@ -122,7 +124,8 @@ def _training_line(tr: object) -> str:
         assert isinstance(cfg, dict)
         stages.append(f"{tr.get('epochs_run')} epochs in {tr.get('seconds')} s (best epoch {tr.get('best_epoch')}; "
                       f"lr {cfg.get('lr')}, crop {cfg.get('crop')}, batch {cfg.get('batch_size')}, "
-                      f"BCE pos_weight {cfg.get('pos_weight', 1.0)})")
+                      f"BCE pos_weight {cfg.get('pos_weight', 1.0)}"
+                      f"{', Dice per slice' if cfg.get('dice_per_image') else ''})")
         tr = tr.get("previous_training")
     if not stages:
         return "not recorded"
@@ -210,7 +213,8 @@ def main(args: argparse.Namespace) -> int:
         init_state, channels = init_net.state_dict(), init_net.config.channels
     cfg = TrainConfig(epochs=epochs, batch_size=args.batch_size, lr=args.lr, crop=args.crop or None,
                       seed=args.seed, threads=args.threads, channels=channels, max_minutes=args.minutes,
-                      init_state=init_state, pos_weight=args.pos_weight)
+                      init_state=init_state, pos_weight=args.pos_weight,
+                      dice_per_image=args.dice == "per-image")
     previous = None
     if args.init and (Path(args.init).parent / "model_card.json").is_file():
         previous = json.loads((Path(args.init).parent / "model_card.json").read_text()).get("training")

@@ -61,3 +61,26 @@ def test_bad_training_options_are_refused(tmp_path: Path, bad: list[str]) -> Non
                                 kinds=ds.kind_index)
     with pytest.raises(ValueError, match="multiple"):
         train(arrays, TrainConfig(epochs=1, crop=int(bad[1]), channels=(4, 8, 8)), progress=False)
+
+
+def test_per_image_dice_weighs_a_missed_small_mask_like_a_large_one() -> None:
+    """Pooled over the batch, a missed 4 px cross-section hides behind a 100 px needle found right; per slice it
+    costs as much as the large one would."""
+    import torch
+
+    target = torch.zeros(2, 16, 16)
+    target[0, 2:12, 2:12] = 1.0  # 100 px, predicted right
+    target[1, 6:8, 6:8] = 1.0  # 4 px, missed
+    logits = torch.full((2, 2, 16, 16), -8.0)
+    logits[0, 0, 2:12, 2:12] = 8.0
+    kinds = torch.tensor([0, 0])
+    pooled = float(loss_fn(logits, target, kinds))
+    per_image = float(loss_fn(logits, target, kinds, per_image=True))
+    assert pooled < 0.1 and per_image > pooled + 0.3
+    # Both are ~0 when every mask is right, and per slice an empty slice with a false detection costs too.
+    logits[1, 0, 6:8, 6:8] = 8.0
+    assert float(loss_fn(logits, target, kinds, per_image=True)) < 0.01
+    empty = torch.zeros(1, 16, 16)
+    fp = torch.full((1, 2, 16, 16), -8.0)
+    fp[0, 0, 0:3, 0:3] = 8.0
+    assert float(loss_fn(fp, empty, torch.tensor([0]), per_image=True)) > 0.8

@@ -60,6 +60,9 @@ class TrainConfig:
     crop: int | None = 128
     """Side of the random training crop (pixels, a multiple of the model's), None for whole slices."""
     dice_weight: float = 1.0
+    dice_per_image: bool = False
+    """Soft Dice per slice, averaged (a 5 px cross-section counts as much as a 150 px needle, and any pixel
+    predicted in a needle-free slice costs), instead of pooled per kind over the batch."""
     pos_weight: float = 1.0
     """BCE weight of needle pixels (> 1 against the under-confidence tiny cross-sections cause)."""
     seed: int = 0
@@ -106,11 +109,16 @@ def _augment(x: NDArray[np.float32], y: NDArray[np.bool_], rng: np.random.Genera
 
 
 def loss_fn(logits: torch.Tensor, target: torch.Tensor, kinds: torch.Tensor, dice_weight: float = 1.0,
-            pos_weight: float = 1.0) -> torch.Tensor:
-    """BCE over the sample's own head plus a soft Dice per kind over the batch (pooled, so empty slices count)."""
+            pos_weight: float = 1.0, per_image: bool = False) -> torch.Tensor:
+    """BCE over the sample's own head plus a soft Dice per kind over the batch (pooled, so empty slices count),
+    or with ``per_image`` a soft Dice per slice, averaged over the batch (small masks weigh as much as large)."""
     sel = logits.gather(1, kinds.view(-1, 1, 1, 1).expand(-1, 1, *logits.shape[2:]))[:, 0]
     bce = functional.binary_cross_entropy_with_logits(sel, target, pos_weight=torch.tensor(float(pos_weight)))
     p = torch.sigmoid(sel)
+    if per_image:
+        inter = (p * target).sum(dim=(1, 2))
+        per = 1.0 - (2.0 * inter + 1.0) / (p.sum(dim=(1, 2)) + target.sum(dim=(1, 2)) + 1.0)
+        return bce + dice_weight * per.mean()
     dice_terms = []
     for k in range(len(KINDS)):
         m = kinds == k
@@ -170,7 +178,7 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, time.perf_counter() - t0)
             opt.zero_grad(set_to_none=True)
-            loss = loss_fn(model(x), y, k, cfg.dice_weight, cfg.pos_weight)
+            loss = loss_fn(model(x), y, k, cfg.dice_weight, cfg.pos_weight, cfg.dice_per_image)
             loss.backward()
             opt.step()
             step += 1
