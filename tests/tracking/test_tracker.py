@@ -662,11 +662,9 @@ def test_a_cross_section_that_misses_is_acquired_again_so_the_full_update_can_co
     frame gives an interim estimate."""
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 35.0, seed=8)
     trk = ThreeSliceTracker(BlindAxialSegmenter(blind), TrackerConfig(), tip_offset=ZERO, prior=_fk_prior(world))
-    misses = 0
-    for _ in range(blind):
+    for k in range(blind):
         acq, ev = _step(trk, world)
-        assert acq.purpose == "entry" and isinstance(ev, MissEvent)
-        misses += 1
+        assert acq.purpose == "entry" and isinstance(ev, MissEvent) and ev.consecutive_misses == k + 1
         assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
     # A refined frame in flight meanwhile is an interim estimate and leaves the cross-sections to come.
     img, T, t = world.acquire(trk.next_acquisitions()[2])
