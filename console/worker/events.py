@@ -170,6 +170,10 @@ class NeedleEstimate(Event):
     plane_from_prior: bool = False
     """Seen in a plane planned from the kinematics alone, before any image axis since the guide last moved
     (tracker_core EstimateEvent.plane_from_prior): shown, but not steered on."""
+    interim: bool = False
+    """From a refined slice that came before a full update's cross-sections (tracker_core EstimateEvent.interim):
+    the orientation out of its plane is the previous update's; the loop holds for the cross-sections
+    (ProcedureConfig.max_interim_holds) before it steers on such an estimate."""
     truth_tip_error_mm: float | None = None
 
 

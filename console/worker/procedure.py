@@ -150,6 +150,13 @@ class ProcedureConfig:
     guide move, before the cross-sections gave an axis) the needle is held still for, waiting for that axis;
     after this many in a row (the cross-sections do not see a needle only just in tissue) the loop acts on them
     like any other until an axis comes, and waits again after the next guide move."""
+    max_interim_holds: int = 3
+    """Other interim estimates (``EstimateEvent.interim``: a full update, which re-estimates the orientation, is
+    under way and its refined slice came before its cross-sections) the needle is held still for, in a row.
+    Acting on them moves the needle while the cross-sections are acquired, which discards them: with an insertion
+    step after every update the full update seldom completed, so the axis of a shallow needle (several degrees
+    out of the refined plane) was kept to the end of the insertion. A round-robin scanner brings the
+    cross-sections in the next two slices; after this many the loop acts on the interim estimates as before."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
@@ -202,6 +209,7 @@ class BiopsyProcedure:
         self._misses = 0
         self._holds = 0
         self._prior_plane_holds = 0
+        self._interim_holds = 0
         self._last_estimate_at: float | None = None
         self._tracking_started_at: float | None = None
         self._frame_wait_since: float | None = None
@@ -554,7 +562,7 @@ class BiopsyProcedure:
             movement=out.movement.kind if out.movement is not None else "first",
             tip_to_target_mm=float(np.linalg.norm(self.target_patient - tip)), processing_ms=proc_ms,
             update_period_s=period, refined_only=out.path == "refined_only", cycle_s=float(out.cycle_s),
-            tip_source=est.tip_source, plane_from_prior=out.plane_from_prior)
+            tip_source=est.tip_source, plane_from_prior=out.plane_from_prior, interim=out.interim)
         self.last_estimate = event
         ctx.publish(event)
         if not c.act_on_estimates:
@@ -568,6 +576,16 @@ class BiopsyProcedure:
             self._prior_plane_holds += 1
             self._act(ctx, CorrectionPlan("hold", "estimate from a plane planned from the kinematics alone: "
                                                   "waiting for the cross-sections' axis", None, None, False,
+                                          float("nan"), float("nan")))
+            return
+        if not out.interim or out.plane_from_prior:
+            self._interim_holds = 0
+        elif self._interim_holds < c.max_interim_holds:
+            # A full update is under way (its refined slice came first): moving now would discard its
+            # cross-sections, and the orientation would not be re-estimated.
+            self._interim_holds += 1
+            self._act(ctx, CorrectionPlan("hold", "interim estimate: waiting for the full update's cross-sections "
+                                                  "to re-estimate the orientation", None, None, False,
                                           float("nan"), float("nan")))
             return
         js = links.robot.joint_state
@@ -847,6 +865,7 @@ class BiopsyProcedure:
 
     def _after_motion(self, guide_moved: bool = False) -> None:
         self._still_tips.clear()
+        self._interim_holds = 0
         if guide_moved:
             self._prior_plane_holds = 0
         self._final_looks = 0

@@ -28,15 +28,19 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     assert records[-1]["event"] == "ProcedureEnded" and records[-1]["outcome"] == rep["outcome"]
     # No steering on an estimate seen in a plane planned from the kinematics alone (after a guide move, before the
     # cross-sections' axis): the correction after each of the first max_prior_plane_holds in a row is a hold.
-    cap = ProcedureConfig().max_prior_plane_holds
-    run = 0
+    # Nor on another interim estimate (a full update under way, its cross-sections still to come): the first
+    # max_interim_holds in a row are holds too (the worker's count also restarts after each motion, so it is
+    # never above the one counted here).
+    cap, cap_interim = ProcedureConfig().max_prior_plane_holds, ProcedureConfig().max_interim_holds
+    run = run_interim = 0
     for i, r in enumerate(records):
         if r["event"] != "NeedleEstimate":
             continue
         run = run + 1 if r["plane_from_prior"] else 0
-        if 0 < run <= cap:
+        run_interim = run_interim + 1 if r["interim"] and not r["plane_from_prior"] else 0
+        if 0 < run <= cap or 0 < run_interim <= cap_interim:
             after = next(x for x in records[i + 1:] if x["event"] in ("CorrectionApplied", "ProcedureEnded"))
-            assert after["event"] == "ProcedureEnded" or after["action"] == "hold", after
+            assert after["event"] == "ProcedureEnded" or after["action"] == "hold", (r, after)
     if rep["reached_target"]:
         assert rep["truth_tip_in_lesion"], rep
         assert rep["final_tip_error_mm"] < 5.0, rep

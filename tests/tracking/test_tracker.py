@@ -674,3 +674,63 @@ def test_a_cross_section_that_misses_is_acquired_again_so_the_full_update_can_co
     full = _track_to_estimate(trk, world)
     assert full.path == "full" and not full.interim and not full.plane_from_prior
     assert _tip_error(full, world) < 1.5 and trk.axis is not None
+
+
+class BlindSpellSegmenter(ThresholdSegmenter):
+    """Sees nothing while ``blind`` is set (a needle lost to every slice planned from a wrong estimate)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.blind = False
+
+    def segment(self, image: np.ndarray, kind: str) -> list[Detection]:
+        if self.blind:
+            self.calls.append(kind)
+            return []
+        return super().segment(image, kind)
+
+
+def test_consecutive_misses_drop_the_estimate_and_re_acquire_from_the_prior() -> None:
+    """After ``reacquire_after_misses`` misses in a row the tracker stops planning from its own estimate (which
+    may have left the needle) and plans a full update from the kinematic prior again; tracking then resumes."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=11)
+    seg = BlindSpellSegmenter()
+    prior = _fk_prior(world, 3.0, 3.0)
+    trk = ThreeSliceTracker(seg, TrackerConfig(reacquire_after_misses=4), tip_offset=ZERO, prior=prior)
+    first = _track_to_estimate(trk, world)
+    assert not first.interim and trk.estimate is not None and trk.axis is not None
+    from_estimate = trk.predicted_needle()
+    seg.blind = True
+    for k in range(1, 4):
+        _, ev = _step(trk, world)
+        assert isinstance(ev, MissEvent) and ev.consecutive_misses == k and "re-acquiring" not in ev.reason
+        assert trk.estimate is not None  # a few misses: still planned from the estimate
+    _, ev = _step(trk, world)
+    assert isinstance(ev, MissEvent) and ev.consecutive_misses == 4 and "re-acquiring from the kinematic" in ev.reason
+    assert trk.estimate is None and trk.axis is None and trk.path == "full"
+    needle = trk.predicted_needle()
+    assert np.allclose(needle.entry_patient, prior.entry_patient) and np.allclose(needle.direction_patient,
+                                                                                   prior.direction_patient)
+    assert not np.allclose(needle.entry_patient, from_estimate.entry_patient, atol=0.5)
+    assert [a.purpose for a in trk.next_acquisitions()] == ["entry", "tip", "refined"]
+    # Still blind: nothing is left to drop, so no further re-acquisition is reported.
+    for k in range(5, 9):
+        _, ev = _step(trk, world)
+        assert isinstance(ev, MissEvent) and ev.consecutive_misses == k and "re-acquiring" not in ev.reason
+    seg.blind = False
+    again = _track_to_estimate(trk, world)
+    assert again.path == "full" and not again.interim and _tip_error(again, world) < 1.5
+
+
+def test_re_acquisition_can_be_switched_off() -> None:
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=11)
+    seg = BlindSpellSegmenter()
+    trk = ThreeSliceTracker(seg, TrackerConfig(reacquire_after_misses=0), tip_offset=ZERO, prior=_fk_prior(world))
+    _track_to_estimate(trk, world)
+    seg.blind = True
+    for _ in range(12):
+        _, ev = _step(trk, world)
+        assert isinstance(ev, MissEvent) and "re-acquiring" not in ev.reason
+    assert trk.estimate is not None
+    with pytest.raises(TrackerError, match="reacquire_after_misses"):
+        TrackerConfig(reacquire_after_misses=-1)

@@ -137,6 +137,12 @@ class TrackerConfig:
     they give lies within this of the frame's plane over the needle's whole length (well inside the 5 mm
     slab), even if the plane was planned before them: the scanner starts the refined slice before the tip
     cross-section is read, and re-planning from an axis that moved by its noise alone would cost a fourth slice."""
+    reacquire_after_misses: int = 6
+    """After this many consecutive misses the estimate, its axis and the cross-sections are dropped and the
+    slices are planned from the kinematic prior again (0: never). An estimate that left the needle (a wrong
+    neighbour plane taken by the search, a distractor in the ROI) would otherwise keep every slice planned
+    from it off the needle until the caller gives up; the prior, re-referenced as the procedure goes, is
+    where the needle was found at the start. A search under way is left to finish first."""
     b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
     def __post_init__(self) -> None:
@@ -148,6 +154,8 @@ class TrackerConfig:
             raise TrackerError(f"whole_fraction must be in (0, 1], got {self.whole_fraction}")
         if self.roi_margin_mm <= 0:
             raise TrackerError(f"roi_margin_mm must be > 0, got {self.roi_margin_mm}")
+        if self.reacquire_after_misses < 0:
+            raise TrackerError(f"reacquire_after_misses must be >= 0, got {self.reacquire_after_misses}")
 
 
 @dataclass(frozen=True)
@@ -409,7 +417,21 @@ class ThreeSliceTracker:
 
     def _miss(self, purpose: Purpose, reason: str, t: float, partial: NeedleEstimate | None = None) -> MissEvent:
         self._misses += 1
+        n = self.config.reacquire_after_misses
+        if (n > 0 and self._misses % n == 0 and self._path != "search"
+                and (self._estimate is not None or self._axis is not None)):
+            self._reacquire()
+            reason = f"{reason}; {self._misses} misses in a row: re-acquiring from the kinematic prior"
         return MissEvent(purpose, reason, t, self._misses, partial)
+
+    def _reacquire(self) -> None:
+        """Forget what the images said since the last reset and plan a full update from the prior (the tip
+        reference, which ties the image tip to the FK's, is kept)."""
+        self._cross.clear()
+        self._axis = None
+        self._estimate = None
+        self._estimate_at = -np.inf
+        self._start_cycle("full")
 
     def _on_cross_section(self, purpose: CrossSectionPurpose, img: NDArray[np.generic], T: FloatArray,
                           t: float) -> TrackerEvent | None:
