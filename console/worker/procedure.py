@@ -148,8 +148,9 @@ class ProcedureConfig:
     max_prior_plane_holds: int = 4
     """Estimates seen in a plane planned from the kinematics alone (``EstimateEvent.plane_from_prior``: after a
     guide move, before the cross-sections gave an axis) the needle is held still for, waiting for that axis;
-    after this many in a row (the cross-sections do not see a needle only just in tissue) the loop acts on them
-    like any other until an axis comes, and waits again after the next guide move."""
+    after this many in a row (the cross-sections do not see a needle only just in tissue) each further one gets an
+    insertion step, so that the needle shows in the cross-sections, but never a re-orientation, a re-reference or
+    the "reached" decision; the count restarts after the next guide move."""
     max_interim_holds: int = 3
     """Other interim estimates (``EstimateEvent.interim``: a full update, which re-estimates the orientation, is
     under way and its refined slice came before its cross-sections) the needle is held still for, in a row.
@@ -157,6 +158,12 @@ class ProcedureConfig:
     step after every update the full update seldom completed, so the axis of a shallow needle (several degrees
     out of the refined plane) was kept to the end of the insertion. A round-robin scanner brings the
     cross-sections in the next two slices; after this many the loop acts on the interim estimates as before."""
+    holds_before_advance: int = 4
+    advance_to_be_seen_max_mm: float = 25.0
+    """After every ``holds_before_advance`` holds in a row (0: never) a needle less than this deep in tissue (FK)
+    and far from the target is inserted one step along its line: only just in tissue, it gives short,
+    low-confidence masks and the cross-sections miss it, and holding it still changes nothing (hit-rate box
+    seeds 28 and 47 ended after 12 holds at the initial 10 mm). The 12-hold limit still counts across it."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
@@ -578,7 +585,21 @@ class BiopsyProcedure:
                                                   "waiting for the cross-sections' axis", None, None, False,
                                           float("nan"), float("nan")))
             return
-        if not out.interim or out.plane_from_prior:
+        if out.plane_from_prior:
+            # Still no axis from the cross-sections in this guide pose after max_prior_plane_holds looks (a needle
+            # only just in tissue): the estimate's direction out of its plane is the kinematics' own, and in the
+            # plane a short mask's direction is the weakest (traced: 10–30° off at 15 mm). Insert one step so
+            # that the cross-sections see the needle; never re-orient, re-reference or finish on such an estimate.
+            ahead = float((self.target_patient - tip) @ np.asarray(est.axis_patient))
+            far = ahead > c.insert_step_mm + c.final_approach_margin_mm
+            why = ("estimate from a plane planned from the kinematics alone, no axis from the cross-sections after "
+                   f"{self._prior_plane_holds} looks: ")
+            self._act(ctx, CorrectionPlan("continue" if far else "hold",
+                                          why + ("one insertion step so that they see the needle (no re-orientation "
+                                                 "on it)" if far else "too near the target to insert on it"),
+                                          None, None, False, float("nan"), ahead))
+            return
+        if not out.interim:
             self._interim_holds = 0
         elif self._interim_holds < c.max_interim_holds:
             # A full update is under way (its refined slice came first): moving now would discard its
@@ -686,6 +707,8 @@ class BiopsyProcedure:
             self._holds += 1
             if self._holds >= c.max_consecutive_holds:
                 self._end_safely(ctx, "tracker", f"{self._holds} consecutive updates unusable: {plan.reason}")
+            elif c.holds_before_advance > 0 and self._holds % c.holds_before_advance == 0:
+                self._advance_to_be_seen(ctx, plan.reason)
             return
         self._holds = 0
         if ctx.requests_pending():
@@ -770,6 +793,31 @@ class BiopsyProcedure:
         self.n_corrections += 1
         self._ensure_visible(ctx)
         self._after_motion(guide_moved=plan.joints_setpoint is not None)
+
+    def _advance_to_be_seen(self, ctx: WorkerContext, why: str) -> None:
+        """After ``holds_before_advance`` holds in a row on a needle still shallow (less than
+        ``advance_to_be_seen_max_mm`` in tissue by the FK) and far from the target, insert one step along its
+        line: a needle only just in tissue gives short, low-confidence masks and no cross-section, and holding
+        it still does not change that. Never near the target, never a re-orientation."""
+        c = self.config
+        assert self.target_patient is not None
+        g, d, tip = self._believed_needle()
+        skin = self._skin(g, d)
+        if skin is None:
+            return
+        in_tissue = float((tip - skin) @ d)
+        ahead = float((self.target_patient - tip) @ d)
+        if in_tissue >= c.advance_to_be_seen_max_mm or ahead <= c.insert_step_mm + 2 * c.final_approach_margin_mm:
+            return
+        ctx.publish(ev.CorrectionApplied(action="continue", q_offset_steps=[], predicted_miss_mm=-1.0,
+                                         detail={"reason": f"{self._holds} holds in a row ({why}) on a needle "
+                                                           f"{in_tissue:.1f} mm in tissue: one insertion step along "
+                                                           "its line so that it can be seen",
+                                                 "ahead_mm": ahead, "limited": False}))
+        if ctx.requests_pending():  # an operator request (a pause, a stop) waits: no motion now
+            log.info("advance to be seen deferred: an operator request waits")
+            return
+        self._advance(ctx, c.insert_step_mm, ahead)
 
     def _ensure_visible(self, ctx: WorkerContext) -> None:
         """Re-insert to ``min_visible_mm`` past the skin if a retraction left too little needle in tissue."""

@@ -38,9 +38,13 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
             continue
         run = run + 1 if r["plane_from_prior"] else 0
         run_interim = run_interim + 1 if r["interim"] and not r["plane_from_prior"] else 0
+        after = next(x for x in records[i + 1:] if x["event"] in ("CorrectionApplied", "ProcedureEnded"))
         if 0 < run <= cap or 0 < run_interim <= cap_interim:
-            after = next(x for x in records[i + 1:] if x["event"] in ("CorrectionApplied", "ProcedureEnded"))
             assert after["event"] == "ProcedureEnded" or after["action"] == "hold", (r, after)
+        elif r["plane_from_prior"]:
+            # Past the cap: at most an insertion step, never a re-orientation or a re-reference on it.
+            assert after["event"] == "ProcedureEnded" or after["action"] in ("hold", "continue"), (r, after)
+            assert after["event"] == "ProcedureEnded" or after["q_offset_steps"] == [], (r, after)
     if rep["reached_target"]:
         assert rep["truth_tip_in_lesion"], rep
         assert rep["final_tip_error_mm"] < 5.0, rep

@@ -1,0 +1,46 @@
+"""A needle the loop cannot use is advanced along its own line while shallow, never re-oriented, and the
+procedure still ends safely when no usable estimate comes."""
+
+from __future__ import annotations
+
+import pytest
+
+from console.bench.procedure_runs import run_trial
+from console.scenario import Scenario
+from console.worker import read_log
+from console.worker.procedure import ProcedureConfig
+from robot_link.correction import CorrectionPolicy
+
+pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
+
+SEEN = "so that it can be seen"
+
+
+def test_holds_on_a_shallow_needle_advance_it_along_its_line_then_end_safely(tmp_path):
+    """No estimate is good enough (the correction demands confidence 0.99), so every one is a hold. After
+    every ``holds_before_advance`` holds the needle, still shallow and far from the target, gets one insertion
+    step along its line, while it is less than ``advance_to_be_seen_max_mm`` in tissue; at
+    ``max_consecutive_holds`` the procedure ends safely. The guide never moves and nothing is retracted."""
+    cfg = ProcedureConfig()
+    sc = Scenario(seed=0, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
+                  max_time_s=200.0)
+    log = tmp_path / "proc.jsonl"
+    rep = run_trial(sc, log_path=log, procedure_overrides={"correction": CorrectionPolicy(min_confidence=0.99)}
+                    ).report
+    records = read_log(log)
+    corrections = [r for r in records if r["event"] == "CorrectionApplied"]
+    advances = [i for i, r in enumerate(corrections) if SEEN in r["detail"]["reason"]]
+    # 10 mm past the skin after the initial insertion, 5 mm a step: advanced at the 4th and 8th hold (15, 20 mm),
+    # and the 12th hold ends the procedure.
+    assert len(advances) == 2, [r["detail"]["reason"] for r in corrections]
+    holds_before = [sum(1 for r in corrections[:i] if r["action"] == "hold") for i in advances]
+    assert holds_before == [cfg.holds_before_advance, 2 * cfg.holds_before_advance]
+    assert all(corrections[i]["action"] == "continue" and corrections[i]["q_offset_steps"] == [] for i in advances)
+    assert all(r["action"] == "hold" for i, r in enumerate(corrections) if i not in advances)
+    assert rep["outcome"].startswith(f"aborted: {cfg.max_consecutive_holds} consecutive updates unusable"), rep
+    assert rep["n_retractions"] == 0 and rep["robot_state_at_end"] in ("STOP", "EMERGENCY")
+    # The guide joints stay where the alignment put them; only the insertion joint moves, and forward.
+    t0 = next(i for i, r in enumerate(records) if r["event"] == "StateChanged" and r["new"].lower() == "tracking")
+    joints = [r["q_steps"] for r in records[t0:] if r["event"] == "JointState"]
+    assert joints and all(q[:-1] == joints[0][:-1] for q in joints)
+    assert joints[-1][-1] > joints[0][-1]
