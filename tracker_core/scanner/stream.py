@@ -1,5 +1,6 @@
 """The Access-i image stream: a websocket (``wss://HOST:7788/SRC?sessionId=ID``) read on a background
-thread, each message decoded into a ``ScannerFrame`` and handed to a thread-safe queue and to listeners.
+thread — the one thread that touches that connection (``websocket_client``) — each message decoded into a
+``ScannerFrame`` and handed to a thread-safe queue and to listeners.
 
 Frames that cannot be used (malformed JSON, wrong data size, geometry that is not orthonormal or that
 disagrees with ``mrSlicePcs``) are rejected with a logged reason and counted in ``stats.rejected``,
@@ -26,6 +27,7 @@ from tracker_core.geometry import SlicePose
 
 from .errors import FrameError, ScannerDisconnected, ScannerTimeout
 from .frames import ScannerFrame, decode_frame
+from .websocket_client import WebSocketClosedError, WebSocketConnection
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +95,6 @@ class ImageStream:
         self._connected = threading.Event()
         self._dead = threading.Event()
         self._thread: threading.Thread | None = None
-        self._ws: object | None = None
 
     # ------------------------------------------------------------------------------ lifecycle
     def start(self, wait_connected_s: float = 3.0) -> ImageStream:
@@ -109,13 +110,9 @@ class ImageStream:
         return self
 
     def stop(self) -> None:
+        """End the stream: the stream thread closes the websocket itself (no other thread touches it, see
+        ``websocket_client``) within about ``0.2 s`` + its close handshake."""
         self._stop.set()
-        ws = self._ws
-        if ws is not None:
-            try:
-                ws.close()  # type: ignore[attr-defined]
-            except Exception:  # closing a broken socket may fail; we are leaving anyway
-                log.debug("closing image websocket failed", exc_info=True)
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=3.0)
         self._dead.set()
@@ -204,15 +201,12 @@ class ImageStream:
         self._events.append(StreamEvent(time.time(), kind, detail))
 
     def _run(self) -> None:
-        from websockets.exceptions import ConnectionClosed
-        from websockets.sync.client import connect
-
         backoff = self.backoff_initial_s
         ever_connected = False
         while not self._stop.is_set():
             try:
-                ws = connect(self.url, ssl=self.ssl_context, open_timeout=self.open_timeout_s, close_timeout=1.0,
-                             max_size=64 * 2**20, compression=None)
+                ws = WebSocketConnection(self.url, self.ssl_context, open_timeout_s=self.open_timeout_s,
+                                         max_size=64 * 2**20)
             except Exception as exc:  # any failure to connect is retried with back-off
                 with self._lock:
                     self._stats.connect_failures += 1
@@ -225,7 +219,6 @@ class ImageStream:
                     break
                 backoff = min(backoff * 2.0, self.backoff_max_s)
                 continue
-            self._ws = ws
             backoff = self.backoff_initial_s
             with self._lock:
                 if ever_connected:
@@ -242,12 +235,10 @@ class ImageStream:
             ever_connected = True
             try:
                 while not self._stop.is_set():
-                    try:
-                        msg = ws.recv(timeout=0.2)
-                    except TimeoutError:
-                        continue
-                    self._handle(msg)
-            except ConnectionClosed as exc:
+                    msg = ws.recv(0.2)
+                    if msg is not None:
+                        self._handle(msg)
+            except WebSocketClosedError as exc:
                 if not self._stop.is_set():
                     with self._lock:
                         self._stats.disconnects += 1
@@ -262,11 +253,7 @@ class ImageStream:
                 log.warning("image websocket: stream error (%s); reconnecting", exc)
             finally:
                 self._connected.clear()
-                self._ws = None
-                try:
-                    ws.close()
-                except Exception:
-                    log.debug("closing image websocket failed", exc_info=True)
+                ws.close()
             if not self.reconnect:
                 break
         self._dead.set()
