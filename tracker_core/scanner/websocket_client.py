@@ -42,7 +42,7 @@ class WebSocketConnection:
     (``str`` for text, ``bytes`` for binary) or None when none arrived in time; ``close()`` ends it."""
 
     def __init__(self, url: str, ssl_context: ssl.SSLContext | None = None, *, open_timeout_s: float = 2.0,
-                 max_size: int = 2**20, ping_interval_s: float = 10.0, ping_timeout_s: float = 10.0,
+                 max_size: int = 2**20, ping_interval_s: float = 20.0, ping_timeout_s: float = 20.0,
                  write_timeout_s: float = 2.0, recv_bufsize: int = 2**16) -> None:
         if ping_interval_s <= 0 or ping_timeout_s <= 0:
             raise ValueError(f"ping_interval_s and ping_timeout_s must be > 0, got {ping_interval_s}, "
