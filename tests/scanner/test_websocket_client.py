@@ -130,38 +130,57 @@ def test_keepalive_pings_a_quiet_peer_and_keeps_the_connection(ws_server: Callab
         ws.close()
 
 
-def test_a_peer_that_goes_silent_is_treated_as_lost() -> None:
-    # A peer that completes the handshake and then never answers anything, pings included (a scanner host
-    # that vanished without closing TCP): no real websocket server does this, so a raw socket plays it.
+@pytest.fixture()
+def raw_peer() -> Iterator[Callable[..., str]]:
+    """A peer that completes the opening handshake, sends the bytes the test gives (``delay_s`` later), and
+    then never answers anything, pings included: faults no real websocket server makes (a scanner host that
+    vanished without closing TCP, a broken frame), so a raw socket plays it. Returns its URL."""
     srv = socket.create_server(("127.0.0.1", 0))
     conns: list[socket.socket] = []
 
-    def serve_once() -> None:
-        c, _ = srv.accept()
-        conns.append(c)
-        req = b""
-        while b"\r\n\r\n" not in req:
-            req += c.recv(4096)
-        key = next(line.split(b":", 1)[1].strip() for line in req.split(b"\r\n")
-                   if line.lower().startswith(b"sec-websocket-key:"))
-        accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
-        c.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                  b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n")
+    def start(after_handshake: bytes, delay_s: float = 0.0) -> str:
+        def serve_once() -> None:
+            c, _ = srv.accept()
+            conns.append(c)
+            req = b""
+            while b"\r\n\r\n" not in req:
+                req += c.recv(4096)
+            key = next(line.split(b":", 1)[1].strip() for line in req.split(b"\r\n")
+                       if line.lower().startswith(b"sec-websocket-key:"))
+            accept = base64.b64encode(hashlib.sha1(key + b"258EAFA5-E914-47DA-95CA-C5AB0DC85B11").digest())
+            c.sendall(b"HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                      b"Sec-WebSocket-Accept: " + accept + b"\r\n\r\n")
+            time.sleep(delay_s)
+            c.sendall(after_handshake)
 
-    t = threading.Thread(target=serve_once, daemon=True)
-    t.start()
-    try:
-        ws = WebSocketConnection(f"ws://127.0.0.1:{srv.getsockname()[1]}/SRC", ping_interval_s=0.2,
-                                 ping_timeout_s=0.3)
-        t0 = time.monotonic()
-        with pytest.raises(WebSocketClosedError, match="keepalive: no answer to a ping"):
-            while time.monotonic() - t0 < 5.0:
-                ws.recv(0.1)
-        assert not ws.open
-    finally:
-        for c in conns:
-            c.close()
-        srv.close()
+        threading.Thread(target=serve_once, daemon=True).start()
+        return f"ws://127.0.0.1:{srv.getsockname()[1]}/SRC"
+
+    yield start
+    for c in conns:
+        c.close()
+    srv.close()
+
+
+def test_a_peer_that_goes_silent_is_treated_as_lost(raw_peer: Callable[..., str]) -> None:
+    ws = WebSocketConnection(raw_peer(b""), ping_interval_s=0.2, ping_timeout_s=0.3)
+    t0 = time.monotonic()
+    with pytest.raises(WebSocketClosedError, match="keepalive: no answer to a ping"):
+        while time.monotonic() - t0 < 5.0:
+            ws.recv(0.1)
+    assert not ws.open
+
+
+def test_a_text_message_that_is_not_utf8_fails_the_connection_clearly(raw_peer: Callable[..., str]) -> None:
+    # Unmasked server frames, sent after the handshake: FIN + text, 2 bytes, 0xFF 0xFE (never valid UTF-8),
+    # then a valid one in the same write.
+    ws = WebSocketConnection(raw_peer(b"\x81\x02\xff\xfe" + b"\x81\x02ok", delay_s=0.3))
+    assert ws.open
+    with pytest.raises(WebSocketClosedError, match=r"not UTF-8 \(invalid start byte at byte 0\)"):
+        ws.recv(2.0)  # the valid message after the broken one is not delivered either
+    assert not ws.open
+    with pytest.raises(WebSocketClosedError, match="not UTF-8"):
+        ws.recv(0.1)
 
 
 def test_invalid_keepalive_settings_are_refused() -> None:

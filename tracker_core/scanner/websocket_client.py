@@ -23,7 +23,7 @@ import ssl
 import time
 
 from websockets.client import ClientProtocol
-from websockets.frames import Frame, Opcode
+from websockets.frames import CloseCode, Frame, Opcode
 from websockets.protocol import State
 from websockets.uri import parse_uri
 
@@ -178,6 +178,8 @@ class WebSocketConnection:
             self._end(why)
 
     def _on_frame(self, frame: Frame) -> None:
+        if self._closed_reason is not None:
+            return  # the connection failed on an earlier frame of the same read: nothing after it is used
         if frame.opcode in (Opcode.TEXT, Opcode.BINARY):
             self._fragment_opcode = frame.opcode
             self._fragments = [bytes(frame.data)]
@@ -187,9 +189,18 @@ class WebSocketConnection:
             return  # ping (answered by the protocol), pong, close (handled by the protocol)
         if frame.fin:
             payload = b"".join(self._fragments)
-            self._messages.append(payload.decode("utf-8") if self._fragment_opcode is Opcode.TEXT else payload)
-            self._fragments = []
-            self._fragment_opcode = None
+            opcode, self._fragments, self._fragment_opcode = self._fragment_opcode, [], None
+            if opcode is not Opcode.TEXT:
+                self._messages.append(payload)
+                return
+            try:
+                self._messages.append(payload.decode("utf-8"))
+            except UnicodeDecodeError as exc:
+                # RFC 6455 §8.1: a text message that is not UTF-8 fails the connection (close code 1007).
+                self._protocol.fail(CloseCode.INVALID_DATA, "text message is not UTF-8")
+                with contextlib.suppress(OSError):
+                    self._flush()
+                self._end(f"the peer sent a text message that is not UTF-8 ({exc.reason} at byte {exc.start})")
 
     def _keepalive(self, now: float) -> None:
         if self._protocol.state is not State.OPEN:
