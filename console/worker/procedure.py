@@ -801,11 +801,10 @@ class BiopsyProcedure:
         it still does not change that. Never near the target, never a re-orientation."""
         c = self.config
         assert self.target_patient is not None
-        g, d, tip = self._believed_needle()
-        skin = self._skin(g, d)
-        if skin is None:
+        fk = self._fk_in_tissue()
+        if fk is None:
             return
-        in_tissue = float((tip - skin) @ d)
+        in_tissue, d, tip = fk
         ahead = float((self.target_patient - tip) @ d)
         if in_tissue >= c.advance_to_be_seen_max_mm or ahead <= c.insert_step_mm + 2 * c.final_approach_margin_mm:
             return
@@ -819,14 +818,22 @@ class BiopsyProcedure:
             return
         self._advance(ctx, c.insert_step_mm, ahead)
 
-    def _ensure_visible(self, ctx: WorkerContext) -> None:
-        """Re-insert to ``min_visible_mm`` past the skin if a retraction left too little needle in tissue."""
-        self._need_links()
+    def _fk_in_tissue(self) -> tuple[float, FloatArray, FloatArray] | None:
+        """(mm of the believed FK needle past the skin of the pre-op volume, its direction, its tip), or None
+        without a volume (or when the line misses the skin)."""
         g, d, tip = self._believed_needle()
         skin = self._skin(g, d)
         if skin is None:
+            return None
+        return float((tip - skin) @ d), d, tip
+
+    def _ensure_visible(self, ctx: WorkerContext) -> None:
+        """Re-insert to ``min_visible_mm`` past the skin if a retraction left too little needle in tissue."""
+        self._need_links()
+        fk = self._fk_in_tissue()
+        if fk is None:
             return
-        in_tissue = float((tip - skin) @ d)
+        in_tissue = fk[0]
         if in_tissue < self.config.min_visible_mm:
             self._insert(self.config.min_visible_mm + 2.0 - in_tissue)
             self._wait_motion(ctx)
