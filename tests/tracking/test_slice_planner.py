@@ -152,3 +152,23 @@ def test_planner_refuses_what_it_cannot_plan() -> None:
         NeedleLine(np.zeros(3), np.zeros(3), 10.0)
     with pytest.raises(PlanningError, match="parallel"):
         SlicePlanner(PlannerConfig(refined_roll="axial")).plan_refined(NeedleLine(np.zeros(3), [0, 0, 1], 40.0))
+
+
+def test_a_retreated_tip_cut_moves_back_along_the_needle_and_stops_short_of_the_entry_cut() -> None:
+    planner = SlicePlanner(PlannerConfig(entry_inset_mm=5.0, tip_backoff_mm=6.0, min_cut_gap_mm=2.0))
+    for needle in _random_needles(50, seed=9):
+        base = planner.plan_cross_sections(needle)
+        for retreat in (1.0, 2.5, 7.5, 100.0):
+            plan = planner.plan_cross_sections(needle, tip_retreat_mm=retreat)
+            assert _conforming(plan.tip)
+            assert plan.entry_cut_mm == pytest.approx(base.entry_cut_mm)
+            np.testing.assert_allclose(plan.entry.position, base.entry.position, atol=1e-12)
+            want = max(base.tip_cut_mm - retreat, min(base.tip_cut_mm, base.entry_cut_mm + 2.0))
+            assert plan.tip_cut_mm == pytest.approx(want)
+            assert _cut_depth(plan.tip, needle) == pytest.approx(want, abs=1e-9)
+            np.testing.assert_allclose(plan.tip.position, needle.point_at(want), atol=1e-9)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(PlanningError, match="tip_retreat_mm"):
+            planner.plan_cross_sections(NeedleLine(np.zeros(3), [1, 0, 0], 40.0), tip_retreat_mm=bad)
+    with pytest.raises(PlanningError, match="min_cut_gap_mm"):
+        PlannerConfig(min_cut_gap_mm=-1.0)

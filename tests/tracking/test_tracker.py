@@ -3,6 +3,8 @@ ROI gating, prior resets and pipelined acquisition."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -734,3 +736,84 @@ def test_re_acquisition_can_be_switched_off() -> None:
     assert trk.estimate is not None
     with pytest.raises(TrackerError, match="reacquire_after_misses"):
         TrackerConfig(reacquire_after_misses=-1)
+
+
+def _tip_cut(trk: ThreeSliceTracker, prior: NeedlePrior) -> float:
+    """How far past the prior's entry, along its direction, the planned tip cross-section lies."""
+    tip = next(a for a in trk.next_acquisitions() if a.purpose == "tip")
+    return float((tip.pose.position - prior.entry_patient) @ prior.direction_patient)
+
+
+def test_a_needle_shallower_than_predicted_is_found_by_moving_the_tip_cross_section_back() -> None:
+    """Skipped insertion steps leave the needle 9 mm short of the FK tip: the tip cross-section, 6 mm behind the
+    FK tip, cuts beyond the needle and sees nothing. With the entry cross-section seeing the needle, each miss in
+    the planned tip plane moves the tip cut 2.5 mm back, until the needle is found and measured."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
+    prior = NeedlePrior(world.entry, world.direction, 40.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(), tip_offset=ZERO, prior=prior)
+    assert _tip_cut(trk, prior) == pytest.approx(34.0, abs=0.05)
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "entry" and ev is None
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "tip" and isinstance(ev, MissEvent)
+    assert "shallower than predicted" in ev.reason and "31.5 mm past the entry" in ev.reason
+    assert _tip_cut(trk, prior) == pytest.approx(31.5, abs=0.05)
+    # A tip frame still acquired in the old plane (pipelining) moves nothing further.
+    old = trk.planner.plan_cross_sections(trk.predicted_needle()).tip
+    img, T, t = world.acquire(Acquisition(trk.config.tip_group, old, "tip"))
+    ev = trk.on_frame(trk.config.tip_group, img, T, t)
+    assert isinstance(ev, MissEvent) and "shallower" not in ev.reason
+    assert _tip_cut(trk, prior) == pytest.approx(31.5, abs=0.05)
+    est = _track_to_estimate(trk, world)
+    assert not est.interim and est.path == "full"
+    assert _tip_error(est, world) < 1.5  # the depth is the image's: 9 mm short of the FK
+    # The estimate measures the depth: the next cuts are planned from it, with no retreat left over.
+    assert trk._tip_retreat_mm == 0.0
+    assert float((trk.predicted_needle().point_at(trk.predicted_needle().depth_mm) - world.tip)
+                 @ world.direction) == pytest.approx(0.0, abs=1.5)
+
+
+def test_without_the_tip_retreat_a_needle_shallower_than_predicted_is_never_measured() -> None:
+    """The same needle with the retreat switched off: every tip cross-section misses, so no full update ever
+    completes (the behaviour the retreat exists for)."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
+    prior = NeedlePrior(world.entry, world.direction, 40.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(tip_retreat_step_mm=0.0), tip_offset=ZERO,
+                            prior=prior)
+    for _ in range(12):
+        acq, ev = _step(trk, world)
+        assert not (isinstance(ev, EstimateEvent) and not ev.interim)
+        if acq.purpose == "tip":
+            assert isinstance(ev, MissEvent) and "shallower" not in ev.reason
+    assert _tip_cut(trk, prior) == pytest.approx(34.0, abs=0.05)
+
+
+def test_the_tip_retreat_stops_short_of_the_entry_cut_and_needs_the_entry_seen() -> None:
+    """No needle at all: the entry cross-section misses too, so the tip cut is never moved; and with the entry
+    seen but the tip never, the cut stops ``min_cut_gap_mm`` beyond the entry cut after at most
+    ``max_tip_retreats`` steps."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
+    prior = NeedlePrior(world.entry, world.direction, 40.0)
+    trk = ThreeSliceTracker(BlindAxialSegmenter(100), TrackerConfig(), tip_offset=ZERO, prior=prior)
+    for _ in range(8):
+        _step(trk, world)
+    assert _tip_cut(trk, prior) == pytest.approx(34.0, abs=0.05)
+
+    def run(max_retreats: int) -> list[float]:
+        seg = BlindSpellSegmenter()  # blind to every tip cross-section, sees the rest
+        trk = ThreeSliceTracker(seg, TrackerConfig(max_tip_retreats=max_retreats, max_pair_age_s=100.0,
+                                                   reacquire_after_misses=0), tip_offset=ZERO, prior=prior)
+        cuts = []
+        for _ in range(40):
+            acq = trk.next_acquisitions()[0]
+            seg.blind = acq.purpose == "tip"
+            img, T, t = world.acquire(acq)
+            trk.on_frame(acq.group, img, T, t)
+            if acq.purpose == "tip":
+                cuts.append(_tip_cut(trk, prior))
+        return cuts
+
+    cuts = run(20)
+    assert min(cuts) == pytest.approx(5.0 + 2.0, abs=0.05)  # entry cut 5 mm, then the 2 mm gap
+    assert all(b <= a + 1e-9 for a, b in itertools.pairwise(cuts))
+    assert run(2)[-1] == pytest.approx(34.0 - 5.0, abs=0.05)

@@ -51,6 +51,9 @@ class PlannerConfig:
     slab's half thickness, so it sees the shaft, not the tip)."""
     min_baseline_mm: float = 8.0
     """If the two cuts would be closer than this (short insertion), they go to 25 % and 75 % of the depth."""
+    min_cut_gap_mm: float = 2.0
+    """A tip cut moved back toward the entry (``plan_cross_sections(tip_retreat_mm=...)``) stays at least this
+    far beyond the entry cut."""
     refined_roll: RefinedRoll = "b0"
     """Rotation of the refined plane about the needle: ``b0`` (contains B0) or the standard plane closest
     to ``sagittal`` / ``coronal`` / ``axial`` that contains the needle."""
@@ -78,7 +81,7 @@ class PlannerConfig:
                                 f"{self.cross_section_mode!r}")
         if self.refined_roll not in ("b0", "sagittal", "coronal", "axial"):
             raise PlanningError(f"refined_roll must be b0/sagittal/coronal/axial, got {self.refined_roll!r}")
-        for name in ("entry_inset_mm", "tip_backoff_mm", "min_baseline_mm", "fov_margin_mm"):
+        for name in ("entry_inset_mm", "tip_backoff_mm", "min_baseline_mm", "min_cut_gap_mm", "fov_margin_mm"):
             v = float(getattr(self, name))
             if not np.isfinite(v) or v < 0:
                 raise PlanningError(f"PlannerConfig.{name} must be finite and >= 0, got {v}")
@@ -202,11 +205,18 @@ class SlicePlanner:
         pose = SlicePose.from_normal(p, n, read_hint=read_hint)
         return pose.normalized_for_access_i()
 
-    def plan_cross_sections(self, needle: NeedleLine) -> CrossSectionPlan:
-        """The entry and tip cross-sections for ``needle``; each centred where it cuts the needle."""
+    def plan_cross_sections(self, needle: NeedleLine, *, tip_retreat_mm: float = 0.0) -> CrossSectionPlan:
+        """The entry and tip cross-sections for ``needle``; each centred where it cuts the needle.
+
+        ``tip_retreat_mm`` moves the tip cut that much back toward the entry (never closer to the entry cut
+        than ``min_cut_gap_mm``): the tracker's search for a needle shallower than predicted."""
         c = self.config
         a = needle.direction_patient
         s_entry, s_tip = self.cut_depths(needle.depth_mm)
+        if not np.isfinite(tip_retreat_mm) or tip_retreat_mm < 0:
+            raise PlanningError(f"tip_retreat_mm must be finite and >= 0, got {tip_retreat_mm}")
+        if tip_retreat_mm > 0:
+            s_tip = max(s_tip - float(tip_retreat_mm), min(s_tip, s_entry + c.min_cut_gap_mm))
         mode: CrossSectionMode = c.cross_section_mode
         notes: list[str] = []
         if mode == "axial":

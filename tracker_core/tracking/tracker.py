@@ -138,6 +138,15 @@ class TrackerConfig:
     slab), even if the plane was planned before them: the scanner starts the refined slice before the tip
     cross-section is read, and re-planning from an axis that moved by its noise alone would cost a fourth slice."""
     reacquire_after_misses: int = 6
+    tip_retreat_step_mm: float = 2.5
+    """When a full update's entry cross-section sees the needle and its tip cross-section, in the plane planned
+    for it, sees nothing, the needle is most likely shallower than predicted (skipped insertion steps, or a
+    guide joint that skipped back along the needle): the tip cut moves this much back toward the entry for the
+    retry (half the 5 mm slab, so that successive slabs overlap and no depth is passed over), down to
+    ``PlannerConfig.min_cut_gap_mm`` beyond the entry cut. An accepted estimate, which measures the depth,
+    or a reset from the prior, ends the search."""
+    max_tip_retreats: int = 4
+    """At most this many retreats of the tip cut in a row."""
     """After this many consecutive misses the estimate, its axis and the cross-sections are dropped and the
     slices are planned from the kinematic prior again (0: never). An estimate that left the needle (a wrong
     neighbour plane taken by the search, a distractor in the ROI) would otherwise keep every slice planned
@@ -258,6 +267,9 @@ class ThreeSliceTracker:
         #: Accepted image tips as (depth beyond the FK tip along the needle (mm), odometer reading), newest last.
         self._tip_refs: list[tuple[float, float]] = []
         self._rejected_tips: list[float] = []
+        #: How far (mm) the tip cross-section is planned behind its usual cut, and after how many retreats.
+        self._tip_retreat_mm = 0.0
+        self._tip_retreats = 0
         self._start_cycle("full")
         if prior is not None:
             self.update_prior(prior)
@@ -311,6 +323,7 @@ class ThreeSliceTracker:
             self._estimate = None
             self._estimate_at = -np.inf
             self._rejected_tips = []
+            self._end_tip_retreat()
             self._start_cycle("full")
 
     # ------------------------------------------------------------------ prediction and planning
@@ -336,7 +349,7 @@ class ThreeSliceTracker:
     def planned_poses(self) -> dict[int, SlicePose]:
         """The pose each of the three slice groups should have now (for a caller that keeps all set)."""
         needle = self.predicted_needle()
-        cs = self.planner.plan_cross_sections(needle)
+        cs = self.planner.plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm)
         c = self.config
         return {c.entry_group: cs.entry, c.tip_group: cs.tip, c.refined_group: self.planner.plan_refined(needle)}
 
@@ -351,7 +364,7 @@ class ThreeSliceTracker:
         cs = None
         for purpose, idx in self._pending:
             if purpose in ("entry", "tip"):
-                cs = cs or self.planner.plan_cross_sections(needle)
+                cs = cs or self.planner.plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm)
                 pose = cs.entry if purpose == "entry" else cs.tip
                 out.append(Acquisition(c.entry_group if purpose == "entry" else c.tip_group, pose, purpose))
             elif purpose == "refined":
@@ -431,7 +444,39 @@ class ThreeSliceTracker:
         self._axis = None
         self._estimate = None
         self._estimate_at = -np.inf
+        self._end_tip_retreat()
         self._start_cycle("full")
+
+    def _end_tip_retreat(self) -> None:
+        self._tip_retreat_mm = 0.0
+        self._tip_retreats = 0
+
+    def _tip_retreat(self, T: FloatArray, shape: tuple[int, int], t: float) -> str:
+        """After a tip cross-section miss: move the tip cut back toward the entry if this cycle's entry
+        cross-section saw the needle and the missed frame was in the plane planned for the tip (a frame still
+        acquired in an older plane says nothing about the new one). Returns a note for the miss ("" if not)."""
+        c = self.config
+        e = self._cross.get("entry")
+        if (self._path != "full" or c.tip_retreat_step_mm <= 0 or self._tip_retreats >= c.max_tip_retreats
+                or e is None or ("entry", 0) in self._pending or abs(t - e.acquired_at) > c.max_pair_age_s):
+            return ""
+        needle = self.predicted_needle()
+        try:
+            now = self.planner.plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm)
+            nxt = self.planner.plan_cross_sections(needle,
+                                                   tip_retreat_mm=self._tip_retreat_mm + c.tip_retreat_step_mm)
+        except PlanningError:
+            return ""
+        n, _ = _plane_of(T)
+        centre = _pose_from_T(T, shape).position
+        same = (abs(float(n @ now.tip.normal)) >= np.cos(np.radians(c.plane_match_deg))
+                and abs(float((centre - now.tip.position) @ now.tip.normal)) <= c.plane_match_mm)
+        if not same or nxt.tip_cut_mm >= now.tip_cut_mm - 1e-6:
+            return ""
+        self._tip_retreat_mm += now.tip_cut_mm - nxt.tip_cut_mm
+        self._tip_retreats += 1
+        return (f"; the needle may be shallower than predicted: the tip cross-section moves back to "
+                f"{nxt.tip_cut_mm:.1f} mm past the entry")
 
     def _on_cross_section(self, purpose: CrossSectionPurpose, img: NDArray[np.generic], T: FloatArray,
                           t: float) -> TrackerEvent | None:
@@ -441,6 +486,8 @@ class ThreeSliceTracker:
         hit = gate_cross_section(dets, T, needle, self.config.roi_margin_mm)
         if hit is None:
             why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
+            if purpose == "tip":
+                why += self._tip_retreat(T, (int(img.shape[0]), int(img.shape[1])), t)
             self._retry(purpose)
             return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         det, centre = hit
@@ -707,6 +754,7 @@ class ThreeSliceTracker:
     def _accept(self, est: NeedleEstimate, plane: SlicePose, path: UpdatePath, t: float, verdict: TipVerdict,
                 force_full: bool = False) -> EstimateEvent:
         self._book_tip(est, verdict)
+        self._end_tip_retreat()  # the estimate measures the depth: the next cuts are planned from it
         prev = self._estimate
         mv = analyse_movement(prev, est, self.config.movement) if prev is not None else None
         self._estimate = est
