@@ -817,3 +817,6 @@ def test_the_tip_retreat_stops_short_of_the_entry_cut_and_needs_the_entry_seen()
     assert min(cuts) == pytest.approx(5.0 + 2.0, abs=0.05)  # entry cut 5 mm, then the 2 mm gap
     assert all(b <= a + 1e-9 for a, b in itertools.pairwise(cuts))
     assert run(2)[-1] == pytest.approx(34.0 - 5.0, abs=0.05)
+    for bad in ({"tip_retreat_step_mm": -1.0}, {"tip_retreat_step_mm": float("nan")}, {"max_tip_retreats": -1}):
+        with pytest.raises(TrackerError, match=next(iter(bad))):
+            TrackerConfig(**bad)  # type: ignore[arg-type]

@@ -138,6 +138,11 @@ class TrackerConfig:
     slab), even if the plane was planned before them: the scanner starts the refined slice before the tip
     cross-section is read, and re-planning from an axis that moved by its noise alone would cost a fourth slice."""
     reacquire_after_misses: int = 6
+    """After this many consecutive misses the estimate, its axis and the cross-sections are dropped and the
+    slices are planned from the kinematic prior again (0: never). An estimate that left the needle (a wrong
+    neighbour plane taken by the search, a distractor in the ROI) would otherwise keep every slice planned
+    from it off the needle until the caller gives up; the prior, re-referenced as the procedure goes, is
+    where the needle was found at the start. A search under way is left to finish first."""
     tip_retreat_step_mm: float = 2.5
     """When a full update's entry cross-section sees the needle and its tip cross-section, in the plane planned
     for it, sees nothing, the needle is most likely shallower than predicted (skipped insertion steps, or a
@@ -147,11 +152,6 @@ class TrackerConfig:
     or a reset from the prior, ends the search."""
     max_tip_retreats: int = 4
     """At most this many retreats of the tip cut in a row."""
-    """After this many consecutive misses the estimate, its axis and the cross-sections are dropped and the
-    slices are planned from the kinematic prior again (0: never). An estimate that left the needle (a wrong
-    neighbour plane taken by the search, a distractor in the ROI) would otherwise keep every slice planned
-    from it off the needle until the caller gives up; the prior, re-referenced as the procedure goes, is
-    where the needle was found at the start. A search under way is left to finish first."""
     b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
     def __post_init__(self) -> None:
@@ -165,6 +165,10 @@ class TrackerConfig:
             raise TrackerError(f"roi_margin_mm must be > 0, got {self.roi_margin_mm}")
         if self.reacquire_after_misses < 0:
             raise TrackerError(f"reacquire_after_misses must be >= 0, got {self.reacquire_after_misses}")
+        if not (np.isfinite(self.tip_retreat_step_mm) and self.tip_retreat_step_mm >= 0):
+            raise TrackerError(f"tip_retreat_step_mm must be finite and >= 0, got {self.tip_retreat_step_mm}")
+        if self.max_tip_retreats < 0:
+            raise TrackerError(f"max_tip_retreats must be >= 0, got {self.max_tip_retreats}")
 
 
 @dataclass(frozen=True)
