@@ -1034,6 +1034,7 @@ class BiopsyProcedure:
             "n_updates": self.n_updates, "n_corrections": self.n_corrections, "n_retractions": self.n_retractions,
             "n_pullbacks": self.n_pullbacks,
             "n_frames_skipped": self.n_frames_skipped,
+            "n_tip_retreats": 0 if self.tracker is None else self.tracker.tip_retreats_total,
             "final_tip_patient_mm": None if le is None else le.tip_patient,
             "target_patient_mm": None if self.target_patient is None else self.target_patient.tolist(),
             "final_tip_to_target_mm": None if le is None else le.tip_to_target_mm,

@@ -758,6 +758,7 @@ def test_a_needle_shallower_than_predicted_is_found_by_moving_the_tip_cross_sect
     assert acq.purpose == "tip" and isinstance(ev, MissEvent)
     assert "shallower than predicted" in ev.reason and "31.5 mm past the entry" in ev.reason
     assert _tip_cut(trk, prior) == pytest.approx(31.5, abs=0.05)
+    assert trk.tip_retreats_total == 1
     # A tip frame still acquired in the old plane (pipelining) moves nothing further.
     old = trk.planner.plan_cross_sections(trk.predicted_needle()).tip
     img, T, t = world.acquire(Acquisition(trk.config.tip_group, old, "tip"))
@@ -768,7 +769,7 @@ def test_a_needle_shallower_than_predicted_is_found_by_moving_the_tip_cross_sect
     assert not est.interim and est.path == "full"
     assert _tip_error(est, world) < 1.5  # the depth is the image's: 9 mm short of the FK
     # The estimate measures the depth: the next cuts are planned from it, with no retreat left over.
-    assert trk._tip_retreat_mm == 0.0
+    assert trk._tip_retreat_mm == 0.0 and trk.tip_retreats_total >= 1  # the count is kept
     assert float((trk.predicted_needle().point_at(trk.predicted_needle().depth_mm) - world.tip)
                  @ world.direction) == pytest.approx(0.0, abs=1.5)
 

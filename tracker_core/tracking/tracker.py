@@ -274,6 +274,7 @@ class ThreeSliceTracker:
         #: How far (mm) the tip cross-section is planned behind its usual cut, and after how many retreats.
         self._tip_retreat_mm = 0.0
         self._tip_retreats = 0
+        self._tip_retreats_total = 0
         self._start_cycle("full")
         if prior is not None:
             self.update_prior(prior)
@@ -291,6 +292,12 @@ class ThreeSliceTracker:
     @property
     def axis(self) -> AxisEstimate | None:
         return self._axis
+
+    @property
+    def tip_retreats_total(self) -> int:
+        """How many times the tip cross-section was moved back toward the entry (a needle shallower than
+        predicted) since the tracker was made."""
+        return self._tip_retreats_total
 
     @property
     def path(self) -> UpdatePath:
@@ -479,6 +486,7 @@ class ThreeSliceTracker:
             return ""
         self._tip_retreat_mm += now.tip_cut_mm - nxt.tip_cut_mm
         self._tip_retreats += 1
+        self._tip_retreats_total += 1
         return (f"; the needle may be shallower than predicted: the tip cross-section moves back to "
                 f"{nxt.tip_cut_mm:.1f} mm past the entry")
 
