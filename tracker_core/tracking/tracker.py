@@ -478,11 +478,7 @@ class ThreeSliceTracker:
                                                    tip_retreat_mm=self._tip_retreat_mm + c.tip_retreat_step_mm)
         except PlanningError:
             return ""
-        n, _ = _plane_of(T)
-        centre = _pose_from_T(T, shape).position
-        same = (abs(float(n @ now.tip.normal)) >= np.cos(np.radians(c.plane_match_deg))
-                and abs(float((centre - now.tip.position) @ now.tip.normal)) <= c.plane_match_mm)
-        if not same or nxt.tip_cut_mm >= now.tip_cut_mm - 1e-6:
+        if not self._in_plane(T, shape, now.tip) or nxt.tip_cut_mm >= now.tip_cut_mm - 1e-6:
             return ""
         self._tip_retreat_mm += now.tip_cut_mm - nxt.tip_cut_mm
         self._tip_retreats += 1
@@ -729,15 +725,17 @@ class ThreeSliceTracker:
             return self._miss("refined", why, t, partial=est)
         return self._accept(est, _pose_from_T(T, img.shape[:2]), path, t, verdict)
 
-    def _match_search(self, T: FloatArray, shape: tuple[int, ...]) -> int | None:
+    def _in_plane(self, T: FloatArray, shape: tuple[int, ...], pose: SlicePose) -> bool:
+        """Whether a frame (``T``, image ``shape``) was acquired in ``pose``'s plane, to ``plane_match_deg`` /
+        ``plane_match_mm``: a frame's own geometry says which planned plane it is."""
         n, _ = _plane_of(T)
         centre = _pose_from_T(T, (int(shape[0]), int(shape[1]))).position
-        cos_tol = np.cos(np.radians(self.config.plane_match_deg))
+        return (abs(float(n @ pose.normal)) >= np.cos(np.radians(self.config.plane_match_deg))
+                and abs(float((centre - pose.position) @ pose.normal)) <= self.config.plane_match_mm)
+
+    def _match_search(self, T: FloatArray, shape: tuple[int, ...]) -> int | None:
         for i, pose in enumerate(self._search_poses):
-            if ("search", i) not in self._pending:
-                continue
-            if abs(float(n @ pose.normal)) >= cos_tol and abs(float((centre - pose.position) @ pose.normal)) \
-                    <= self.config.plane_match_mm:
+            if ("search", i) in self._pending and self._in_plane(T, shape, pose):
                 return i
         return None
 
