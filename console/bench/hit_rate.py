@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "outcome": rep["outcome"], "truth_tip_to_target_mm": rep.get("truth_tip_to_target_mm"),
                                "final_tip_error_mm": rep.get("final_tip_error_mm"),
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
-                               "n_retractions": rep["n_retractions"], "n_tip_retreats": rep.get("n_tip_retreats", 0),
+                               "n_retractions": rep["n_retractions"], "n_tip_retreats": rep["n_tip_retreats"],
                                "procedure_time_s": rep["procedure_time_s"]})
             done += 1
             bar.update()

@@ -769,7 +769,10 @@ def test_a_needle_shallower_than_predicted_is_found_by_moving_the_tip_cross_sect
     assert not est.interim and est.path == "full"
     assert _tip_error(est, world) < 1.5  # the depth is the image's: 9 mm short of the FK
     # The estimate measures the depth: the next cuts are planned from it, with no retreat left over.
-    assert trk._tip_retreat_mm == 0.0 and trk.tip_retreats_total >= 1  # the count is kept
+    planned_tip = trk.planned_poses()[trk.config.tip_group]
+    usual = trk.planner.plan_cross_sections(trk.predicted_needle()).tip
+    np.testing.assert_allclose(planned_tip.position, usual.position, atol=1e-9)
+    assert trk.tip_retreats_total >= 1  # the count is kept
     assert float((trk.predicted_needle().point_at(trk.predicted_needle().depth_mm) - world.tip)
                  @ world.direction) == pytest.approx(0.0, abs=1.5)
 
