@@ -93,6 +93,44 @@ def test_nearby_lobes_are_one_instance_distant_ones_two() -> None:
     assert not big.mask[20:24, 14:16].any()
 
 
+def _whole_map_instances(prob: np.ndarray, threshold: float, min_area_px: int, group_px: int
+                         ) -> list[tuple[float, np.ndarray]]:
+    """Reference: the components computed on the whole map, without the bounding-box crop."""
+    from scipy import ndimage
+    eight = np.ones((3, 3), bool)
+    fg = prob > threshold
+    grouped = ndimage.binary_dilation(fg, structure=eight, iterations=group_px) if group_px else fg
+    labels, n = ndimage.label(grouped, structure=eight)
+    labels = np.where(fg, labels, 0)
+    out = []
+    for lab in range(1, n + 1):
+        m = labels == lab
+        if m.sum() >= min_area_px:
+            out.append((float(prob[m].mean()), m))
+    out.sort(key=lambda t: (-t[0], -int(t[1].sum())))
+    return out
+
+
+@pytest.mark.parametrize("group_px", [0, 1, 2, 3])
+def test_instances_equal_the_whole_map_computation(group_px: int) -> None:
+    # Blobs at the corners and edges (where the crop meets the image border), lobes just inside and just
+    # outside the grouping distance, and speckle: the cropped computation must give exactly the whole map's.
+    rng = np.random.default_rng(group_px)
+    for trial in range(30):
+        prob = (rng.random((48, 40)) ** 30).astype(np.float32)
+        for _ in range(int(rng.integers(1, 5))):
+            r = int(rng.choice([0, 1, 46, 47, int(rng.integers(48))]))
+            c = int(rng.choice([0, 39, int(rng.integers(40))]))
+            prob[max(r - 2, 0):r + 2, max(c - 3, 0):c + 3] = rng.uniform(0.55, 1.0)
+        got = instances_from_probability(prob, "axial", threshold=0.5, min_area_px=2, group_px=group_px)
+        ref = _whole_map_instances(prob, 0.5, 2, group_px)[:20]  # at most 20 instances are returned
+        assert len(got) == len(ref), trial
+        for d, (score, mask) in zip(got, ref, strict=True):
+            assert d.mask.shape == prob.shape
+            assert np.array_equal(d.mask, mask), trial
+            assert d.score == pytest.approx(score, abs=1e-6)
+
+
 def test_detection_validates_its_fields() -> None:
     with pytest.raises(ValueError, match="score"):
         Detection(mask=np.ones((4, 4), bool), score=1.5, kind="axial")

@@ -64,17 +64,30 @@ def instances_from_probability(prob: NDArray[np.floating], kind: Kind, threshold
     """
     if prob.ndim != 2:
         raise ValueError(f"probability map must be 2D, got shape {prob.shape}")
-    fg = prob > threshold
-    if not fg.any():
+    fg_full = prob > threshold
+    rows, cols = np.flatnonzero(fg_full.any(axis=1)), np.flatnonzero(fg_full.any(axis=0))
+    if rows.size == 0:
         return []
+    # Work inside the foreground's bounding box grown by the grouping distance: two foreground pixels are grouped
+    # through the overlap of their dilations, which lies between them, so the components are exactly the whole
+    # map's (tested against it) at a fraction of the cost when the needle covers a few hundred of ~37 000 pixels.
+    m = max(group_px, 0)
+    r0, r1 = max(int(rows[0]) - m, 0), min(int(rows[-1]) + m + 1, prob.shape[0])
+    c0, c1 = max(int(cols[0]) - m, 0), min(int(cols[-1]) + m + 1, prob.shape[1])
+    fg, p = fg_full[r0:r1, c0:c1], prob[r0:r1, c0:c1]
     grouped = ndimage.binary_dilation(fg, structure=_EIGHT, iterations=group_px) if group_px > 0 else fg
     labels, n = ndimage.label(grouped, structure=_EIGHT)
     labels = np.where(fg, labels, 0)
     idx = np.arange(1, n + 1)
     areas = ndimage.sum_labels(fg, labels, idx)
-    means = ndimage.mean(prob, labels, idx)
-    keep = [(float(np.clip(m, 0.0, 1.0)), int(a), int(lab)) for lab, a, m in zip(idx, areas, means, strict=True)
+    means = ndimage.mean(p, labels, idx)
+    keep = [(float(np.clip(mu, 0.0, 1.0)), int(a), int(lab)) for lab, a, mu in zip(idx, areas, means, strict=True)
             if a >= min_area_px]
     keep.sort(key=lambda t: (-t[0], -t[1]))
     # Masks only for the instances returned (a noisy map can have hundreds of components).
-    return [Detection(mask=labels == lab, score=sc, kind=kind) for sc, _, lab in keep[:max_instances]]
+    out: list[Detection] = []
+    for sc, _, lab in keep[:max_instances]:
+        mask = np.zeros(prob.shape, dtype=bool)
+        mask[r0:r1, c0:c1] = labels == lab
+        out.append(Detection(mask=mask, score=sc, kind=kind))
+    return out
