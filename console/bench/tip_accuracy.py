@@ -4,7 +4,8 @@ estimated physical tip vs the simulator's physical tip (3D Euclidean), and the a
 Each trial: a fresh simulated suite (phantom seed and a lesion target varying with the trial), the guided
 pre-op flow, the initial 10 mm insertion, a manual insertion to the trial's depth, then tracking with
 ``act_on_estimates=False`` until ``updates`` estimates (default 3) have arrived; the last one is scored.
-Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``.
+Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
+(``ProcedureConfig.axis_in_plane_fusion``, off by default).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from .procedure_runs import extra_options, random_lesion_centre
 PAPER_DEPTHS_MM = (18.43, 60.98)
 
 
-def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None) -> dict[str, Any]:
+def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
+              axis_in_plane_fusion: bool = False) -> dict[str, Any]:
     rng = np.random.default_rng([seed, 11])
     sc = Scenario(seed=seed, lesion=LesionSpec(center_patient_mm=random_lesion_centre(rng)),
                   step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
@@ -40,7 +42,8 @@ def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None) -
     try:
         cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
                               scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
-                              robot_port=suite.robot.port, act_on_estimates=False, segmenter=segmenter)
+                              robot_port=suite.robot.port, act_on_estimates=False, segmenter=segmenter,
+                              axis_in_plane_fusion=axis_in_plane_fusion)
         proc = BiopsyProcedure(cfg)
         w = ProcedureWorker(proc, synchronous=True)
         refused: list[str] = []
@@ -83,7 +86,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     n = int(opts.get("trials", 3 if args.quick else 11))
     updates = int(opts.get("updates", 3))
     depths = np.linspace(*PAPER_DEPTHS_MM, n)
-    trials = [one_trial(args.seed * 1000 + i, float(d), updates, opts.get("segmenter"))
+    fusion = opts.get("axis_in_plane_fusion", "0")
+    if fusion not in ("0", "1"):
+        raise ValueError(f"axis_in_plane_fusion must be 0 or 1, got {fusion!r}")
+    trials = [one_trial(args.seed * 1000 + i, float(d), updates, opts.get("segmenter"), fusion == "1")
               for i, d in enumerate(tqdm(depths, desc="tip-accuracy"))]
     errs = np.array([t["tip_error_mm"] for t in trials if "tip_error_mm" in t])
     angs = np.array([t["axis_error_deg"] for t in trials if "axis_error_deg" in t])
@@ -95,5 +101,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "axis_error_deg_mean": float(angs.mean()) if found else None,
         "n_trials": n, "n_trials_with_estimate": found,
         "paper_tip_error_mm": "1.179 ± 0.385",
+        "axis_in_plane_fusion": fusion == "1",
     }
     return {"trials": trials, "summary": summary}

@@ -105,6 +105,9 @@ class ProcedureConfig:
     fk_direction_sigma_deg: float = 3.0
     """Trust in the FK needle direction when the tracker fuses it with the image axis (0: no fusion). Fusion
     steadies the axis of a short needle but biases it toward the FK that skipped steps made wrong."""
+    axis_in_plane_fusion: bool = False
+    """``TrackerConfig.axis_in_plane_fusion`` (the refined mask's in-plane direction blended with the
+    cross-section axis) when ``tracker`` is not given: off by default, see its documentation."""
     axis_sigma_deg: float = 1.5
     """1-σ error of one needle-axis estimate of a deep needle (docs/benchmarks.md, tracking core)."""
     centre_sigma_mm: float = 0.7
@@ -948,7 +951,8 @@ class BiopsyProcedure:
         from tracker_core.tracking import PlannerConfig
 
         return TrackerConfig(planner=PlannerConfig(cross_section_mode=self.config.cross_section_mode),  # type: ignore[arg-type]
-                             prior_direction_sigma_deg=self.config.fk_direction_sigma_deg)
+                             prior_direction_sigma_deg=self.config.fk_direction_sigma_deg,
+                             axis_in_plane_fusion=self.config.axis_in_plane_fusion)
 
     def _load_segmenter(self) -> Any:
         if self._segmenter is None:

@@ -214,3 +214,47 @@ def test_prior_direction_fusion_weighs_the_fit_against_the_kinematics() -> None:
     mid = locate_needle(mask, T, prior=prior, tip_offset=ZERO, prior_direction_sigma_deg=3.0)
     assert ang(mid.axis_patient, turned) < ang(plain.axis_patient, turned)
     assert ang(mid.axis_patient, a) < 4.0
+
+
+def test_cross_section_line_sets_the_in_plane_direction_by_inverse_variance() -> None:
+    """A lopsided artifact whose centre line runs 5° off the needle in the slice: the cross-section line (the
+    true direction) pulls the in-plane direction by its weight against the fit's, whose σ is at least
+    FIT_DIRECTION_FLOOR_DEG; it replaces the blend with the prior rather than stacking on it."""
+    from tracker_core.localization.locate import FIT_DIRECTION_FLOOR_DEG
+
+    entry, a = np.array([2.0, -4.0, 1.0]), unit(np.array([1.0, 0.3, 0.1]))
+    w = unit(np.cross(a, [0.0, 0.0, 1.0]))
+    n = unit(np.cross(a, w))
+    tilted = unit(a + np.tan(np.radians(5.0)) * w)  # what the mask shows
+    pose = SlicePose.from_normal(entry + 20 * a, n, read_hint=a)
+    T = pose.T_patient_pixel(SHAPE, SPACING)
+    mask = bar_mask(pose, entry, entry + 40 * tilted, 2.5)
+    line = (entry + 5 * a, a)
+    ang = lambda u, v: float(np.degrees(np.arccos(min(1.0, abs(float(u @ v))))))  # noqa: E731
+    plain = locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=line)
+    assert plain.through_plane_fused and ang(plain.axis_patient, a) == pytest.approx(5.0, abs=0.5)
+    exact = locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=line,
+                          through_plane_sigma_deg=1e-3)
+    assert ang(exact.axis_patient, a) < 0.02
+    vague = locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=line,
+                          through_plane_sigma_deg=1e4)
+    assert ang(vague.axis_patient, plain.axis_patient) < 0.01
+    # σ_line = the fit's floor: the line's weight is at least one half.
+    even = locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=line,
+                         through_plane_sigma_deg=FIT_DIRECTION_FLOOR_DEG)
+    assert 0.02 < ang(even.axis_patient, a) <= 0.5 * ang(plain.axis_patient, a) + 0.05
+    # The blend with the prior is replaced, not added: a prior turned the other way changes nothing.
+    prior = NeedlePrior(entry, unit(a - np.tan(np.radians(6.0)) * w), 40.0)
+    with_prior = locate_needle(mask, T, tip_offset=ZERO, prior=prior, through_plane_line=line,
+                               through_plane_sigma_deg=FIT_DIRECTION_FLOOR_DEG, prior_direction_sigma_deg=0.01)
+    assert ang(with_prior.axis_patient, even.axis_patient) < 1e-6
+    # A line that the slice contradicts (3 mm out of a slab of ±2.5 mm) is not used at all.
+    off = (entry + 5 * a + 3.0 * n, a)
+    refused = locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=off,
+                            through_plane_max_mm=2.5, through_plane_sigma_deg=1e-3)
+    assert not refused.through_plane_fused
+    assert ang(refused.axis_patient, plain.axis_patient) < 0.01
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(LocalizationError, match="through_plane_sigma_deg"):
+            locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=line,
+                          through_plane_sigma_deg=bad)

@@ -638,8 +638,16 @@ def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_
     img, T, t = world.acquire(in_flight)
     later = trk.on_frame(refined_group, img, T, t)
     assert isinstance(later, EstimateEvent) and not later.plane_from_prior
-    # The same plane, read with the cross-sections' axis: the FK's error out of the plane is gone.
-    assert _axis_error_deg(early, world) > 2.0 * _axis_error_deg(later, world)
+    # The same plane, read with the cross-sections' axis: the FK's error out of the plane is gone (in the
+    # plane the mask's direction is blended with the axis, which leans a little on the 4° FK: not tested here).
+    n = np.asarray(T)[:3, 2] / np.linalg.norm(np.asarray(T)[:3, 2])
+
+    def out_of_plane_error_deg(e: EstimateEvent) -> float:
+        return abs(float(np.degrees(np.arcsin(np.clip(e.estimate.axis_patient @ n, -1, 1))
+                                    - np.arcsin(np.clip(world.direction @ n, -1, 1)))))
+    assert out_of_plane_error_deg(early) > 0.8  # (measured 1.05° and 0.24°)
+    assert out_of_plane_error_deg(early) > 3.0 * out_of_plane_error_deg(later)
+    assert _axis_error_deg(later, world) < _axis_error_deg(early, world)
 
 
 class BlindAxialSegmenter(ThresholdSegmenter):
@@ -824,3 +832,34 @@ def test_the_tip_retreat_stops_short_of_the_entry_cut_and_needs_the_entry_seen()
     for bad in ({"tip_retreat_step_mm": -1.0}, {"tip_retreat_step_mm": float("nan")}, {"max_tip_retreats": -1}):
         with pytest.raises(TrackerError, match=next(iter(bad))):
             TrackerConfig(**bad)  # type: ignore[arg-type]
+
+
+class LopsidedSegmenter(ThresholdSegmenter):
+    """Refined masks grow a side lobe along the entry half of the needle (as a real artifact's bloom does), so
+    the mask's centre line tilts in the slice; cross-sections are as usual."""
+
+    def segment(self, image: np.ndarray, kind: str) -> list[Detection]:
+        dets = super().segment(image, kind)
+        if kind != "refined" or not dets:
+            return dets
+        m = dets[0].mask
+        u = np.nonzero(m)[1]
+        # The half of the mask nearer the image's left (the entry or the tip: either tilts the line).
+        half = m & (np.arange(m.shape[1])[None, :] < np.median(u))
+        lobe = np.roll(half, 2, axis=0) | np.roll(half, 4, axis=0) | np.roll(half, 6, axis=0)
+        return [Detection(mask=m | lobe, score=0.9, kind=kind), *dets[1:]]
+
+
+def test_the_cross_section_axis_straightens_a_lopsided_refined_mask() -> None:
+    """TrackerConfig.axis_in_plane_fusion: the refined slice's in-plane direction is blended with the
+    cross-section axis, so a mask tilted by a side lobe gives a better axis than the mask alone."""
+    errs = {}
+    for fusion in (True, False):
+        world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 50.0, seed=11)
+        cfg = TrackerConfig(full_every=1, axis_in_plane_fusion=fusion)
+        trk = ThreeSliceTracker(LopsidedSegmenter(), cfg, tip_offset=ZERO, prior=_fk_prior(world, 0.0, 0.0))
+        full = [e for e in (_track_to_estimate(trk, world) for _ in range(4)) if not e.interim]
+        assert full, "no estimate from a full update"
+        errs[fusion] = float(np.mean([_axis_error_deg(e, world) for e in full]))
+    assert errs[False] > 0.7  # the lobe does tilt the mask's line (measured 0.98° and 0.44°)
+    assert errs[True] < 0.6 * errs[False]

@@ -35,6 +35,28 @@ ASPECT_FULL = 3.0
 """Linearity term: (aspect − 1) / (ASPECT_FULL − 1), clipped; aspect = √(λ1/λ2)."""
 PRIOR_ANGLE_SIGMA_DEG = 15.0
 CROSS_SECTION_SIGMA_MM = 2.0
+FIT_DIRECTION_FLOOR_DEG = 1.5
+"""Systematic part of the in-plane direction error of the centre-line fit, added in quadrature to the fit's
+own standard error when the fit is blended with another direction: the artifact's outline is lopsided in ways
+the fit's residuals do not show (a short, wide bloom; a side lobe). Measured: 1.2–1.9° rms in-plane error
+over two sets of 11 tip-accuracy insertions (docs/tracking.md, "Localisation", step 5)."""
+
+
+def _line_in_slab(xs_line: tuple[FloatArray, FloatArray], line: MaskLine, max_mm: float | None) -> bool:
+    """Whether the cross-section line runs along the fitted needle and, at both artifact ends, within
+    ``max_mm`` of the slice plane (the slice sees the needle inside its slab; a line outside it is wrong)."""
+    p0, d = xs_line
+    a, n = line.axis_patient, line.normal_patient
+    da = float(d @ a)
+    if abs(da) <= 0.5:
+        return False
+    if max_mm is None:
+        return True
+    for X in (line.start_patient, line.end_patient):
+        L = p0 + (float((X - p0) @ a) / da) * d
+        if abs(float((L - X) @ n)) > float(max_mm):
+            return False
+    return True
 
 
 def _term_gauss(x: float, sigma: float) -> float:
@@ -70,6 +92,7 @@ def locate_needle(
     cross_section_points: ArrayLike | None = None,
     through_plane_line: tuple[ArrayLike, ArrayLike] | None = None,
     through_plane_max_mm: float | None = None,
+    through_plane_sigma_deg: float | None = None,
     prior_direction_sigma_deg: float | None = None,
     max_gap_mm: float | None = None,
 ) -> NeedleEstimate:
@@ -93,6 +116,11 @@ def locate_needle(
       in its 5 mm slab the needle lies). With ``through_plane_max_mm`` (half the slab thickness), a line
       that passes farther than that from the plane at either end is contradicted by this slice, which sees
       the needle inside its slab, and is not used.
+    * ``through_plane_sigma_deg``: the 1-σ direction uncertainty of ``through_plane_line``. When given (and
+      the line is used), the in-plane direction is the inverse-variance blend of the mask's centre-line fit
+      (its standard error and :data:`FIT_DIRECTION_FLOOR_DEG` in quadrature) and the line's direction
+      projected into the slice, in place of the blend with the prior below: two independent measurements
+      of the same direction, where the prior's is (mostly) the same cross-section line again.
     * ``prior_direction_sigma_deg``: when given (with a prior), the in-plane direction is the
       inverse-variance blend of the mask's centre-line fit (its standard error from the fit) and the
       prior's direction projected into the slice: a short, wide artifact leans on the kinematics, a long
@@ -113,15 +141,32 @@ def locate_needle(
     expected = (prior.entry_patient, prior.tip_patient) if prior is not None else None
     line: MaskLine = fit_mask_line(mask, T, orient=orient, max_gap_mm=max_gap_mm, expected_ends=expected)
     a = line.axis_patient
-    if prior is not None and prior_direction_sigma_deg is not None and np.isfinite(line.direction_sigma_rad):
+    xs_line: tuple[FloatArray, FloatArray] | None = None
+    if through_plane_line is not None:
+        xs_line = (as_point(through_plane_line[0], "through_plane_line point"),
+                   as_unit(through_plane_line[1], "through_plane_line direction"))
+    if through_plane_sigma_deg is not None and not (np.isfinite(through_plane_sigma_deg)
+                                                    and through_plane_sigma_deg > 0):
+        raise LocalizationError(f"through_plane_sigma_deg must be > 0, got {through_plane_sigma_deg}")
+    blend: tuple[FloatArray, float] | None = None  # (direction, its σ in rad) the fit is blended with
+    if (xs_line is not None and through_plane_sigma_deg is not None and np.isfinite(line.direction_sigma_rad)
+            and _line_in_slab(xs_line, line, through_plane_max_mm)):
+        blend = (xs_line[1], float(np.radians(through_plane_sigma_deg)))
+        fit_sigma = float(np.hypot(line.direction_sigma_rad, np.radians(FIT_DIRECTION_FLOOR_DEG)))
+    elif prior is not None and prior_direction_sigma_deg is not None and np.isfinite(line.direction_sigma_rad):
+        blend = (prior.direction_patient, float(np.radians(max(prior_direction_sigma_deg, 1e-3))))
+        fit_sigma = float(line.direction_sigma_rad)
+    if blend is not None:
         n_pl = line.normal_patient
-        p_in = prior.direction_patient - float(prior.direction_patient @ n_pl) * n_pl
+        p_in = blend[0] - float(blend[0] @ n_pl) * n_pl
         if float(np.linalg.norm(p_in)) > 0.5:
             p_in = p_in / float(np.linalg.norm(p_in))
-            phi = float(np.arctan2(float(np.cross(a, p_in) @ n_pl), float(a @ p_in)))  # a → prior, about n
-            w_fit = 1.0 / max(line.direction_sigma_rad, 1e-6) ** 2
-            w_pr = 1.0 / np.radians(max(prior_direction_sigma_deg, 1e-3)) ** 2
-            R = rotation_about_axis(n_pl, phi * w_pr / (w_pr + w_fit))
+            if float(p_in @ a) < 0:
+                p_in = -p_in
+            phi = float(np.arctan2(float(np.cross(a, p_in) @ n_pl), float(a @ p_in)))  # a → other, about n
+            w_fit = 1.0 / max(fit_sigma, 1e-6) ** 2
+            w_other = 1.0 / blend[1] ** 2
+            R = rotation_about_axis(n_pl, phi * w_other / (w_other + w_fit))
             a_new = R @ a
             line = replace(line, axis_patient=a_new, across_patient=np.cross(n_pl, a_new))
             a = a_new
@@ -146,9 +191,8 @@ def locate_needle(
         entry, tip = entry + shift, tip + shift
 
     fused = False
-    if through_plane_line is not None:
-        p0 = as_point(through_plane_line[0], "through_plane_line point")
-        d = as_unit(through_plane_line[1], "through_plane_line direction")
+    if xs_line is not None:
+        p0, d = xs_line
         da = float(d @ a)
         if abs(da) > 0.5:  # the line runs along the needle; otherwise it cannot say where the needle is
             n = line.normal_patient

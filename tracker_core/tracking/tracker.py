@@ -107,6 +107,14 @@ class TrackerConfig:
     variance, so a short baseline (shallow needle) leans on the kinematics and a long one on the image."""
     cross_section_sigma_mm: float = 0.7
     """Uncertainty of one cross-section centre (artifact lopsidedness, pixel quantisation)."""
+    axis_in_plane_fusion: bool = False
+    """Blend the refined mask's in-plane direction with the cross-section axis projected into the slice, by
+    inverse variance (``locate_needle(through_plane_sigma_deg=...)``): the mask's centre-line fit alone tilts
+    with a short, wide artifact (up to 10° measured), the axis through two centres far apart does not. Off by
+    default: on a still needle it cut the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean (two sets of 11
+    insertions), but over 100 + 100 hit-rate biopsies it hit no more lesions and gave 5 false successes
+    against 2 (docs/benchmarks.md). Off: only the axis's out-of-plane slope is used (the mask sets the
+    in-plane direction, blended with the prediction at ``prior_direction_sigma_deg``)."""
     reestimate_baseline_gain: float = 1.5
     """Re-estimate the orientation when the cross-sections could now be this many times farther apart
     than when the axis was last estimated (the needle went deeper: a better axis is available)."""
@@ -531,6 +539,16 @@ class ThreeSliceTracker:
             return self.segmenter.segment(img, kind)
         return self.segmenter.segment(img, kind, window=win)  # type: ignore[call-arg]  # (checked at init)
 
+    def axis_sigma_deg(self, ax: AxisEstimate) -> float:
+        """1-σ direction uncertainty of a cross-section axis (degrees): √2·σ_centre / baseline, combined with
+        the prior's ``prior_direction_sigma_deg`` when the axis was fused with it (:meth:`_fuse_with_prior`)."""
+        c = self.config
+        s_img = np.sqrt(2.0) * c.cross_section_sigma_mm / max(ax.baseline_mm, 1e-6)
+        if self._prior is not None and c.prior_direction_sigma_deg > 0:
+            s_pr = np.radians(c.prior_direction_sigma_deg)
+            s_img = 1.0 / np.sqrt(1.0 / s_img**2 + 1.0 / s_pr**2)
+        return float(np.degrees(s_img))
+
     def _fuse_with_prior(self, ax: AxisEstimate) -> AxisEstimate:
         """Inverse-variance blend of the cross-section direction with the prior's (small-angle model).
 
@@ -563,13 +581,17 @@ class ThreeSliceTracker:
                              self._prior.lateral_sigma_mm if self._prior else 5.0)
         fresh = [o.centre_patient for o in self._cross.values()]
         line = None
+        line_sigma_deg = None
         if self._axis is not None:
             line = (self._axis.entry_centre_patient, self._axis.direction_patient)
+            if self.config.axis_in_plane_fusion:
+                line_sigma_deg = self.axis_sigma_deg(self._axis)
         try:
             est = locate_needle(det.mask, T, prior=orient, score=float(det.score), tip_offset=self.tip_offset,
                                 b0_patient=self._b0, cross_section_points=np.array(fresh) if fresh else None,
                                 through_plane_line=line,
                                 through_plane_max_mm=0.5 * self.config.planner.thickness_mm,
+                                through_plane_sigma_deg=line_sigma_deg,
                                 prior_direction_sigma_deg=self.config.prior_direction_sigma_deg or None)
         except LocalizationError as err:
             return None, f"refined slice: {err}"
