@@ -638,8 +638,9 @@ def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_
     img, T, t = world.acquire(in_flight)
     later = trk.on_frame(refined_group, img, T, t)
     assert isinstance(later, EstimateEvent) and not later.plane_from_prior
-    # The same plane, read with the cross-sections' axis: the FK's error out of the plane is gone (in the
-    # plane the mask's direction is blended with the axis, which leans a little on the 4° FK: not tested here).
+    # The same plane, read with the cross-sections' axis: the FK's error out of the plane is gone. (In the plane
+    # the direction is the mask's, or with axis_in_plane_fusion blended with an axis that leans a little on the
+    # 4° FK: the out-of-plane part is what this test is about.)
     n = np.asarray(T)[:3, 2] / np.linalg.norm(np.asarray(T)[:3, 2])
 
     def out_of_plane_error_deg(e: EstimateEvent) -> float:
@@ -835,8 +836,8 @@ def test_the_tip_retreat_stops_short_of_the_entry_cut_and_needs_the_entry_seen()
 
 
 class LopsidedSegmenter(ThresholdSegmenter):
-    """Refined masks grow a side lobe along the entry half of the needle (as a real artifact's bloom does), so
-    the mask's centre line tilts in the slice; cross-sections are as usual."""
+    """Refined masks grow a side lobe along one half of the needle (as real artifacts' masks can), so the mask's
+    centre line tilts in the slice; cross-sections are as usual."""
 
     def segment(self, image: np.ndarray, kind: str) -> list[Detection]:
         dets = super().segment(image, kind)
