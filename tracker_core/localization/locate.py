@@ -42,21 +42,27 @@ the fit's residuals do not show (a short, wide bloom; a side lobe). Measured: 1.
 over two sets of 11 tip-accuracy insertions (docs/tracking.md, "Localisation", step 5)."""
 
 
+def _onto_line_out_of_plane(xs_line: tuple[FloatArray, FloatArray], a: FloatArray, n: FloatArray,
+                            points: tuple[FloatArray, ...]) -> list[FloatArray] | None:
+    """Each in-plane point (on the needle of in-plane direction ``a``) given the cross-section line's
+    out-of-plane coordinate (along the slice normal ``n``) at the same along-needle position; None when the
+    line does not run along the needle (it cannot say where the needle is)."""
+    p0, d = xs_line
+    da = float(d @ a)
+    if abs(da) <= 0.5:
+        return None
+    return [X + float((p0 + (float((X - p0) @ a) / da) * d - X) @ n) * n for X in points]
+
+
 def _line_in_slab(xs_line: tuple[FloatArray, FloatArray], line: MaskLine, max_mm: float | None) -> bool:
     """Whether the cross-section line runs along the fitted needle and, at both artifact ends, within
     ``max_mm`` of the slice plane (the slice sees the needle inside its slab; a line outside it is wrong)."""
-    p0, d = xs_line
-    a, n = line.axis_patient, line.normal_patient
-    da = float(d @ a)
-    if abs(da) <= 0.5:
+    ends = (line.start_patient, line.end_patient)
+    moved = _onto_line_out_of_plane(xs_line, line.axis_patient, line.normal_patient, ends)
+    if moved is None:
         return False
-    if max_mm is None:
-        return True
-    for X in (line.start_patient, line.end_patient):
-        L = p0 + (float((X - p0) @ a) / da) * d
-        if abs(float((L - X) @ n)) > float(max_mm):
-            return False
-    return True
+    return max_mm is None or all(float(np.linalg.norm(m - X)) <= float(max_mm) for m, X in zip(moved, ends,
+                                                                                               strict=True))
 
 
 def _term_gauss(x: float, sigma: float) -> float:
@@ -191,28 +197,20 @@ def locate_needle(
         entry, tip = entry + shift, tip + shift
 
     fused = False
-    if xs_line is not None:
-        p0, d = xs_line
-        da = float(d @ a)
-        if abs(da) > 0.5:  # the line runs along the needle; otherwise it cannot say where the needle is
-            n = line.normal_patient
-            out = []
-            for X in (entry, tip):
-                s = float((X - p0) @ a) / da
-                L = p0 + s * d
-                out.append(X + float((L - X) @ n) * n)
-            worst = max(float(np.linalg.norm(out[0] - entry)), float(np.linalg.norm(out[1] - tip)))
-            if through_plane_max_mm is None or worst <= float(through_plane_max_mm):
-                entry, tip = out[0], out[1]
-                fused = True
+    out = None if xs_line is None else _onto_line_out_of_plane(xs_line, a, line.normal_patient, (entry, tip))
+    if out is not None:
+        worst = max(float(np.linalg.norm(out[0] - entry)), float(np.linalg.norm(out[1] - tip)))
+        if through_plane_max_mm is None or worst <= float(through_plane_max_mm):
+            entry, tip = out[0], out[1]
+            fused = True
     seg = tip - entry
     if float(np.linalg.norm(seg)) < 1e-6:
         raise LocalizationError("the located needle has zero length (entry == tip)")
     # The direction is the centre-line fit over the whole mask (better than two end points, each a pixel
     # or so uncertain); when fused, its out-of-plane slope is the cross-section line's.
     axis = a.copy()
-    if fused:
-        n = line.normal_patient
+    if fused and xs_line is not None:
+        n, d = line.normal_patient, xs_line[1]
         axis = a + (float(d @ n) / float(d @ a)) * n
         axis = axis / float(np.linalg.norm(axis))
 

@@ -539,15 +539,21 @@ class ThreeSliceTracker:
             return self.segmenter.segment(img, kind)
         return self.segmenter.segment(img, kind, window=win)  # type: ignore[call-arg]  # (checked at init)
 
-    def axis_sigma_deg(self, ax: AxisEstimate) -> float:
-        """1-σ direction uncertainty of a cross-section axis (degrees): √2·σ_centre / baseline, combined with
-        the prior's ``prior_direction_sigma_deg`` when the axis was fused with it (:meth:`_fuse_with_prior`)."""
+    def _axis_sigmas_rad(self, ax: AxisEstimate) -> tuple[float, float | None]:
+        """σ of a cross-section axis's direction from the image, √2·σ_centre / baseline, and the prior's σ it
+        is fused with (None: no fusion, no prior or ``prior_direction_sigma_deg`` ≤ 0), radians."""
         c = self.config
-        s_img = np.sqrt(2.0) * c.cross_section_sigma_mm / max(ax.baseline_mm, 1e-6)
-        if self._prior is not None and c.prior_direction_sigma_deg > 0:
-            s_pr = np.radians(c.prior_direction_sigma_deg)
-            s_img = 1.0 / np.sqrt(1.0 / s_img**2 + 1.0 / s_pr**2)
-        return float(np.degrees(s_img))
+        s_img = float(np.sqrt(2.0) * c.cross_section_sigma_mm / max(ax.baseline_mm, 1e-6))
+        if self._prior is None or c.prior_direction_sigma_deg <= 0:
+            return s_img, None
+        return s_img, float(np.radians(c.prior_direction_sigma_deg))
+
+    def axis_sigma_deg(self, ax: AxisEstimate) -> float:
+        """1-σ direction uncertainty of a cross-section axis (degrees): the image's σ, combined with the
+        prior's when the axis was fused with it (:meth:`_fuse_with_prior`)."""
+        s_img, s_pr = self._axis_sigmas_rad(ax)
+        s = s_img if s_pr is None else 1.0 / np.sqrt(1.0 / s_img**2 + 1.0 / s_pr**2)
+        return float(np.degrees(s))
 
     def _fuse_with_prior(self, ax: AxisEstimate) -> AxisEstimate:
         """Inverse-variance blend of the cross-section direction with the prior's (small-angle model).
@@ -555,11 +561,9 @@ class ThreeSliceTracker:
         σ_image ≈ √2·σ_centre / baseline (rad); σ_prior from the config. The fused line keeps passing
         through the midpoint of the two centres, which the cross-sections do measure well.
         """
-        c = self.config
-        if self._prior is None or c.prior_direction_sigma_deg <= 0:
+        s_img, s_pr = self._axis_sigmas_rad(ax)
+        if self._prior is None or s_pr is None:
             return ax
-        s_img = np.sqrt(2.0) * c.cross_section_sigma_mm / max(ax.baseline_mm, 1e-6)
-        s_pr = np.radians(c.prior_direction_sigma_deg)
         w_img, w_pr = 1.0 / s_img**2, 1.0 / s_pr**2
         d_pr = self._prior.direction_patient
         if float(d_pr @ ax.direction_patient) < 0:
