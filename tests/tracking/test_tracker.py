@@ -648,7 +648,7 @@ def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_
                                     - np.arcsin(np.clip(world.direction @ n, -1, 1)))))
     assert out_of_plane_error_deg(early) > 0.8  # (measured 1.05° and 0.24°)
     assert out_of_plane_error_deg(early) > 3.0 * out_of_plane_error_deg(later)
-    assert _axis_error_deg(later, world) < _axis_error_deg(early, world)
+    assert _axis_error_deg(early, world) > 2.0 * _axis_error_deg(later, world)  # the default: no in-plane blend
 
 
 class BlindAxialSegmenter(ThresholdSegmenter):
