@@ -381,9 +381,10 @@ def test_a_dark_structure_in_line_with_the_tip_does_not_move_the_tip_when_an_odo
 
 
 def test_a_single_first_image_tip_is_not_a_reference() -> None:
-    # The first estimate after a guide move can be the bad one: a later tip that disagrees replaces it.
+    # The first estimate after a guide move can be the bad one: a later tip that disagrees replaces it. (The
+    # limit on tips far beyond the FK tip, which would catch this one, is switched off to show it.)
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=6)
-    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, tip_overshoot_unreferenced_mm=0.0)
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO,
                             prior=NeedlePrior(_fk_prior(world, 1.0, 1.0).entry_patient,
                                               _fk_prior(world, 1.0, 1.0).direction_patient, 30.0, inserted_mm=0.0))
@@ -393,6 +394,35 @@ def test_a_single_first_image_tip_is_not_a_reference() -> None:
     world.blobs = ()
     second = _track_to_estimate(trk, world)
     assert second.estimate.tip_source == "image" and _tip_error(second, world) < 1.0
+
+
+@pytest.mark.parametrize("odometer", [True, False])
+def test_before_any_reference_a_tip_far_beyond_the_fk_tip_is_limited_and_not_made_a_reference(
+        odometer: bool) -> None:
+    # A dark structure in line with the tip from the first frame on (a still needle imaged a few times, as
+    # in the tip-accuracy bench): no image tip has yet measured the FK tip's offset, but the FK tip itself
+    # bounds how deep the needle can be.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=6)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    p = _fk_prior(world, 1.0, 1.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO,
+                            prior=NeedlePrior(p.entry_patient, p.direction_patient, 30.0,
+                                              inserted_mm=30.0 if odometer else None))
+    world.blobs = ((world.tip + 3.0 * world.direction, 3.5),)
+    first = _track_to_estimate(trk, world)
+    if not odometer:  # an FK depth nobody vouches for bounds nothing
+        assert first.estimate.tip_source == "image" and _tip_error(first, world) > 4.0
+        return
+    assert first.estimate.tip_source == "kinematics" and _tip_error(first, world) < 1.5
+    assert first.estimate.confidence < 0.9
+    # Not a reference: three clean image tips are needed before the tighter limit applies, and a tip 2 mm
+    # beyond the FK tip (inside the 3 mm) is taken as the image's until then.
+    world.blobs = ()
+    tips = [_track_to_estimate(trk, world) for _ in range(2)]
+    assert [t.estimate.tip_source for t in tips] == ["image", "image"]
+    world.depth += 2.0  # the needle 2 mm deeper than the odometer says (within the registration's tolerance)
+    ev = _track_to_estimate(trk, world)
+    assert ev.estimate.tip_source == "image" and _tip_error(ev, world) < 1.0
 
 
 def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_one_believed() -> None:

@@ -129,6 +129,16 @@ class TrackerConfig:
     predicted depth (``tip_source="kinematics"``, confidence scaled by ``kinematic_tip_confidence``); see
     ``_limit_tip``, which also limits tips far short of it. 1.5 mm: closed-loop traces showed masks running
     1.5–6 mm into a 5 mm sphere lesion while the prediction was right to about 0.5 mm."""
+    tip_overshoot_unreferenced_mm: float = 3.0
+    """Until that reference exists (fewer than ``tip_reference_count`` agreeing image tips: the first
+    estimates after the needle is found, or a still needle imaged only a few times), a tip more than this
+    beyond the prior's FK tip itself is limited in the same way (0: off). The FK tip is where the odometer and
+    the registration put the needle; the console accepts a registration only to 1 mm RMS
+    (``registration_max_rms_mm``) and skipping only loses insertion, so an image tip 3 mm beyond it is a dark
+    structure in line with the needle, not the needle: in the tip-accuracy bench's 56.7 mm insertion the mask
+    ran 3.6–4.9 mm on into a dark region with the FK tip 0.02 mm from the physical one. Wider than
+    ``tip_overshoot_mm`` because the FK tip's own offset from the image tips (registration, needle length,
+    the artifact model) has not been measured yet."""
     tip_undershoot_mm: float = 3.0
     tip_undershoot_fraction: float = 0.2
     kinematic_tip_confidence: float = 0.8
@@ -607,7 +617,8 @@ class ThreeSliceTracker:
 
         The prediction is the prior's FK tip moved along the needle by how far beyond it the latest
         ``tip_reference_window`` accepted image tips lay, once ``tip_reference_count`` of them agree within
-        ``tip_reference_agreement_mm`` (one or two tips after a re-orientation can both be bad). While only the
+        ``tip_reference_agreement_mm`` (one or two tips after a re-orientation can both be bad); until then only
+        a tip more than ``tip_overshoot_unreferenced_mm`` beyond the FK tip itself is limited. While only the
         insertion moves, the FK tip advances by exactly the insertion commanded (the odometer), and a guide
         move carries the needle's insertion with it, so the reference holds across re-orientations; it is only
         trusted with an odometer (``NeedlePrior.inserted_mm``: the caller does not re-reference the insertion
@@ -623,17 +634,20 @@ class ThreeSliceTracker:
         c = self.config
         if pr is None or pr.inserted_mm is None or c.tip_overshoot_mm <= 0:
             return est, ("image", 0.0)
-        refs = self._tip_refs[-c.tip_reference_window:]
-        if len(refs) < c.tip_reference_count:
-            return est, ("image", 0.0)
-        offsets = np.array([r[0] for r in refs])
-        med = float(np.median(offsets))
-        agreeing = offsets[np.abs(offsets - med) <= c.tip_reference_agreement_mm]
-        if len(agreeing) < c.tip_reference_count:
-            return est, ("image", 0.0)  # no consistent reference yet: each new image tip may make one
         a = est.axis_patient
-        fk_tip = self._fk_tip(pr)
-        beyond = float((est.tip_patient - fk_tip) @ a) - float(np.median(agreeing))
+        beyond_fk = float((est.tip_patient - self._fk_tip(pr)) @ a)
+        refs = self._tip_refs[-c.tip_reference_window:]
+        offsets = np.array([r[0] for r in refs])
+        agreeing = offsets[np.abs(offsets - float(np.median(offsets))) <= c.tip_reference_agreement_mm] \
+            if len(refs) >= c.tip_reference_count else offsets[:0]
+        if len(agreeing) < c.tip_reference_count:
+            # No consistent reference yet (each new image tip may make one): only a tip far beyond the FK tip
+            # itself is limited.
+            lim = c.tip_overshoot_unreferenced_mm
+            if lim <= 0 or beyond_fk <= lim:
+                return est, ("image", 0.0)
+            return self._tip_moved_back(est, beyond_fk), ("limited", beyond_fk)
+        beyond = beyond_fk - float(np.median(agreeing))
         moved = float(pr.inserted_mm - refs[-1][1])
         short_limit = c.tip_undershoot_mm + c.tip_undershoot_fraction * abs(moved)
         if -short_limit <= beyond <= c.tip_overshoot_mm:
@@ -642,9 +656,15 @@ class ThreeSliceTracker:
             recent = [*self._rejected_tips, beyond][-c.max_kinematic_tips:]
             if len(recent) >= c.max_kinematic_tips and max(recent) - min(recent) <= c.tip_overshoot_mm:
                 return est, ("believed", beyond)
-        depth = max(float((est.tip_patient - est.entry_patient) @ a) - beyond, 0.0)
+        return self._tip_moved_back(est, beyond), ("limited", beyond)
+
+    def _tip_moved_back(self, est: NeedleEstimate, beyond_mm: float) -> NeedleEstimate:
+        """The estimate with the image's line but its tip moved ``beyond_mm`` back along it (to the predicted
+        depth): ``tip_source="kinematics"``, confidence scaled by ``kinematic_tip_confidence``."""
+        a = est.axis_patient
+        depth = max(float((est.tip_patient - est.entry_patient) @ a) - beyond_mm, 0.0)
         return replace(est, tip_patient=est.entry_patient + depth * a, tip_source="kinematics",
-                       confidence=float(est.confidence * c.kinematic_tip_confidence)), ("limited", beyond)
+                       confidence=float(est.confidence * self.config.kinematic_tip_confidence))
 
     @staticmethod
     def _fk_tip(pr: NeedlePrior) -> FloatArray:
