@@ -128,6 +128,7 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
         "n_corrections": s["n_corrections"],
         "n_retractions": s["n_retractions"],
         "n_tip_retreats": s["n_tip_retreats"],
+        "n_kinematic_tips": s["n_kinematic_tips"],
         "procedure_time_s": wall_s,
         "closed_loop": scenario.closed_loop,
         "scenario": scenario.source,

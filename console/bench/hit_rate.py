@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "final_tip_error_mm": rep.get("final_tip_error_mm"),
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
                                "n_retractions": rep["n_retractions"], "n_tip_retreats": rep["n_tip_retreats"],
+                               "n_kinematic_tips": rep["n_kinematic_tips"],
                                "procedure_time_s": rep["procedure_time_s"]})
             done += 1
             bar.update()

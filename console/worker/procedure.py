@@ -213,6 +213,8 @@ class BiopsyProcedure:
         self._robot_lock = threading.Lock()
         # Counters for reports.
         self.n_updates = 0
+        #: Estimates whose tip the tracker put at the odometer's depth (``tip_source == "kinematics"``).
+        self.n_kinematic_tips = 0
         self.n_frames_skipped = 0
         self.n_corrections = 0
         self.n_retractions = 0
@@ -562,6 +564,7 @@ class BiopsyProcedure:
         c = self.config
         est = out.estimate
         self.n_updates += 1
+        self.n_kinematic_tips += est.tip_source == "kinematics"
         now = time.time()
         period = None if self._last_estimate_at is None else now - self._last_estimate_at
         self._last_estimate_at = now
@@ -1039,6 +1042,7 @@ class BiopsyProcedure:
             "n_pullbacks": self.n_pullbacks,
             "n_frames_skipped": self.n_frames_skipped,
             "n_tip_retreats": 0 if self.tracker is None else self.tracker.tip_retreats_total,
+            "n_kinematic_tips": self.n_kinematic_tips,
             "final_tip_patient_mm": None if le is None else le.tip_patient,
             "target_patient_mm": None if self.target_patient is None else self.target_patient.tolist(),
             "final_tip_to_target_mm": None if le is None else le.tip_to_target_mm,

@@ -415,6 +415,10 @@ def test_before_any_reference_a_tip_far_beyond_the_fk_tip_is_limited_and_not_mad
         return
     assert first.estimate.tip_source == "kinematics" and _tip_error(first, world) < 1.5
     assert first.estimate.confidence < 0.9
+    # The needle is still: the same overshoot again and again is not believed (it did not move with an insertion).
+    for _ in range(3):
+        ev = _track_to_estimate(trk, world)
+        assert ev.estimate.tip_source == "kinematics" and _tip_error(ev, world) < 1.5
     # Not a reference: three clean image tips are needed before the tighter limit applies, and a tip 2 mm
     # beyond the FK tip (inside the 3 mm) is taken as the image's until then.
     world.blobs = ()
@@ -423,6 +427,53 @@ def test_before_any_reference_a_tip_far_beyond_the_fk_tip_is_limited_and_not_mad
     world.depth += 2.0  # the needle 2 mm deeper than the odometer says (within the registration's tolerance)
     ev = _track_to_estimate(trk, world)
     assert ev.estimate.tip_source == "image" and _tip_error(ev, world) < 1.0
+
+
+def _advancing(world: World, fk_short_mm: float, step_mm: float, n: int,
+               blobs: tuple[tuple[np.ndarray, float], ...] = ()) -> list[EstimateEvent]:
+    """``n`` estimates of a needle inserted ``step_mm`` before each, with the odometer (and the FK depth)
+    ``fk_short_mm`` behind the real depth, and no reference yet."""
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    p = _fk_prior(world, 1.0, 1.0)
+
+    def prior() -> NeedlePrior:
+        return NeedlePrior(p.entry_patient, p.direction_patient, world.depth - fk_short_mm,
+                           inserted_mm=world.depth - fk_short_mm)
+
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    world.blobs = blobs
+    out = []
+    for k in range(n):
+        if k:
+            world.depth += step_mm
+            trk.update_prior(prior())
+        out.append(_track_to_estimate(trk, world))
+    return out
+
+
+def test_tips_far_beyond_the_fk_tip_that_advance_with_the_insertion_are_believed_and_made_the_reference() -> None:
+    # The guide lost steps while it moved back along the needle (the alignment): the real needle is 4.5 mm
+    # deeper than the FK says. Its tips are limited at first, then, having moved with the odometer by 4 mm
+    # at a steady offset, believed; the reference they make is the real one.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
+    evs = _advancing(world, fk_short_mm=4.5, step_mm=2.0, n=5)
+    assert [e.estimate.tip_source for e in evs] == ["kinematics", "kinematics", "image", "image", "image"]
+    assert max(_tip_error_at(e, world, 2.0 * (len(evs) - 1 - k)) for k, e in enumerate(evs[2:], 2)) < 1.0
+
+
+def _tip_error_at(ev: EstimateEvent, world: World, depth_back_mm: float) -> float:
+    """Tip error against the needle as it was ``depth_back_mm`` shallower (an earlier estimate)."""
+    return float(np.linalg.norm(ev.estimate.tip_patient - (world.tip - depth_back_mm * world.direction)))
+
+
+def test_a_dark_structure_fixed_in_the_tissue_ahead_of_an_advancing_needle_is_not_believed() -> None:
+    # The same insertion with the FK right, into a long dark structure in line: the mask's end stays where the
+    # structure ends while the odometer advances, so the offsets do not agree and the tips stay limited.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
+    blob = ((world.tip + 5.0 * world.direction, 5.0),)
+    evs = _advancing(world, fk_short_mm=0.0, step_mm=1.5, n=4, blobs=blob)
+    assert [e.estimate.tip_source for e in evs] == ["kinematics"] * 4
+    assert max(_tip_error_at(e, world, 1.5 * (len(evs) - 1 - k)) for k, e in enumerate(evs)) < 1.5
 
 
 def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_one_believed() -> None:

@@ -43,10 +43,12 @@ from .roi_gate import DetectionLike, gate_cross_section, gate_refined, roi_windo
 from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner, plane_contains_line
 
 Purpose = Literal["entry", "tip", "refined", "search"]
-#: How an estimate's tip relates to the odometer prediction ("image": no usable reference yet; "agrees";
-#: "limited": replaced by the prediction; "believed": short of it again and again, so taken, and the reference
-#: restarted from it) and how far beyond it the image tip lay (mm).
-TipVerdict = tuple[Literal["image", "agrees", "limited", "believed"], float]
+#: How an estimate's tip relates to the odometer prediction ("image": no usable reference yet, and not far
+#: beyond the FK tip; "agrees"; "limited": replaced by the prediction; "believed": short of it again and again,
+#: so taken, and the reference restarted from it; "limited_fk": no reference yet and far beyond the FK tip, so
+#: put at the FK depth; "advanced": far beyond the FK tip again and again while advancing with the insertion,
+#: so taken, and made the reference) and how far beyond it the image tip lay (mm).
+TipVerdict = tuple[Literal["image", "agrees", "limited", "believed", "limited_fk", "advanced"], float]
 UpdatePath = Literal["full", "refined_only", "search"]
 
 
@@ -138,7 +140,18 @@ class TrackerConfig:
     structure in line with the needle, not the needle: in the tip-accuracy bench's 56.7 mm insertion the mask
     ran 3.6–4.9 mm on into a dark region with the FK tip 0.02 mm from the physical one. Wider than
     ``tip_overshoot_mm`` because the FK tip's own offset from the image tips (registration, needle length,
-    the artifact model) has not been measured yet."""
+    the artifact model) has not been measured yet.
+
+    Such tips are believed (and become the reference) when ``max_kinematic_tips`` of them in a row lie beyond
+    the FK tip by amounts that agree within ``tip_overshoot_mm`` while the odometer advanced by at least
+    ``tip_advance_to_believe_mm`` between the first and the last: the tip then moves with the insertion, as the
+    needle does and a dark structure fixed in the tissue does not. A guide joint that loses steps while it
+    moves back along the needle (the alignment) can leave the real tip that far ahead of the FK; a still needle
+    is never believed this way."""
+    tip_advance_to_believe_mm: float = 3.0
+    """Insertion (mm, by the odometer) over which consistent tips far beyond the FK tip must have advanced with
+    it to be believed (see ``tip_overshoot_unreferenced_mm``): twice the agreement tolerance, so a structure
+    fixed in the tissue, whose offset from the FK tip shrinks by the insertion, does not pass as consistent."""
     tip_undershoot_mm: float = 3.0
     tip_undershoot_fraction: float = 0.2
     kinematic_tip_confidence: float = 0.8
@@ -289,6 +302,9 @@ class ThreeSliceTracker:
         #: Accepted image tips as (depth beyond the FK tip along the needle (mm), odometer reading), newest last.
         self._tip_refs: list[tuple[float, float]] = []
         self._rejected_tips: list[float] = []
+        #: Tips limited to the FK depth before any reference ("limited_fk"), in a row, as (depth beyond the FK
+        #: tip (mm), odometer reading), newest last.
+        self._fk_limited_tips: list[tuple[float, float]] = []
         #: How far (mm) the tip cross-section is planned behind its usual cut, and after how many retreats.
         self._tip_retreat_mm = 0.0
         self._tip_retreats = 0
@@ -340,6 +356,7 @@ class ThreeSliceTracker:
         self._prior = prior
         if guide_moved:
             self._rejected_tips = []
+            self._fk_limited_tips = []
         if ref is None:
             self._prior_at_reset = prior
             return
@@ -352,6 +369,7 @@ class ThreeSliceTracker:
             self._estimate = None
             self._estimate_at = -np.inf
             self._rejected_tips = []
+            self._fk_limited_tips = []
             self._end_tip_retreat()
             self._start_cycle("full")
 
@@ -618,7 +636,8 @@ class ThreeSliceTracker:
         The prediction is the prior's FK tip moved along the needle by how far beyond it the latest
         ``tip_reference_window`` accepted image tips lay, once ``tip_reference_count`` of them agree within
         ``tip_reference_agreement_mm`` (one or two tips after a re-orientation can both be bad); until then only
-        a tip more than ``tip_overshoot_unreferenced_mm`` beyond the FK tip itself is limited. While only the
+        a tip more than ``tip_overshoot_unreferenced_mm`` beyond the FK tip itself is limited, unless such tips
+        keep that offset while the insertion advances (believed, and made the reference). While only the
         insertion moves, the FK tip advances by exactly the insertion commanded (the odometer), and a guide
         move carries the needle's insertion with it, so the reference holds across re-orientations; it is only
         trusted with an odometer (``NeedlePrior.inserted_mm``: the caller does not re-reference the insertion
@@ -646,7 +665,13 @@ class ThreeSliceTracker:
             lim = c.tip_overshoot_unreferenced_mm
             if lim <= 0 or beyond_fk <= lim:
                 return est, ("image", 0.0)
-            return self._tip_moved_back(est, beyond_fk), ("limited", beyond_fk)
+            run = [*self._fk_limited_tips, (beyond_fk, float(pr.inserted_mm))][-c.max_kinematic_tips:]
+            offs = [r[0] for r in run]
+            ins = [r[1] for r in run]
+            if (len(run) >= c.max_kinematic_tips and max(offs) - min(offs) <= c.tip_overshoot_mm
+                    and max(ins) - min(ins) >= c.tip_advance_to_believe_mm):
+                return est, ("advanced", beyond_fk)
+            return self._tip_moved_back(est, beyond_fk), ("limited_fk", beyond_fk)
         beyond = beyond_fk - float(np.median(agreeing))
         moved = float(pr.inserted_mm - refs[-1][1])
         short_limit = c.tip_undershoot_mm + c.tip_undershoot_fraction * abs(moved)
@@ -674,13 +699,23 @@ class ThreeSliceTracker:
     def _book_tip(self, est: NeedleEstimate, verdict: TipVerdict) -> None:
         """Update the odometer reference with an accepted estimate's tip verdict (see :meth:`_limit_tip`)."""
         kind, beyond = verdict
+        pr = self._prior
         if kind == "limited":
             self._rejected_tips.append(beyond)
+            return
+        if kind == "limited_fk":
+            if pr is not None and pr.inserted_mm is not None:
+                self._fk_limited_tips.append((beyond, float(pr.inserted_mm)))
+                del self._fk_limited_tips[:-max(1, self.config.max_kinematic_tips)]
             return
         self._rejected_tips = []
         if kind == "believed":
             self._tip_refs = []  # the reference was wrong (the needle did not advance): start a new one
-        pr = self._prior
+        if kind == "advanced":
+            # The tips limited on the way agree with this one and moved with the insertion: they are the reference.
+            keep = max(0, self.config.max_kinematic_tips - 1)
+            self._tip_refs = self._fk_limited_tips[len(self._fk_limited_tips) - keep:] if keep else []
+        self._fk_limited_tips = []
         if pr is not None and pr.inserted_mm is not None:
             off = float((est.tip_patient - self._fk_tip(pr)) @ est.axis_patient)
             self._tip_refs.append((off, float(pr.inserted_mm)))
