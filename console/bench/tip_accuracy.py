@@ -4,7 +4,8 @@ estimated physical tip vs the simulator's physical tip (3D Euclidean), and the a
 Each trial: a fresh simulated suite (phantom seed and a lesion target varying with the trial), the guided
 pre-op flow, the initial 10 mm insertion, a manual insertion to the trial's depth, then tracking with
 ``act_on_estimates=False`` until ``updates`` estimates (default 3) have arrived; the last one is scored.
-Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
+A drawn lesion whose plan is refused is replaced by the next draw for the same depth (``refused_draws``
+in the trial's row). Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
 (``ProcedureConfig.axis_in_plane_fusion``, off by default).
 """
 
@@ -31,12 +32,35 @@ from .procedure_runs import extra_options, random_lesion_centre
 PAPER_DEPTHS_MM = (18.43, 60.98)
 
 
+#: Lesions drawn per trial before giving up: a drawn target the plan refuses (no room for the guide outside the
+#: skin, or beyond the insertion's travel) is no insertion, and the next one is drawn for the same depth.
+MAX_DRAWS = 5
+
+
+class _PlanRefusedError(RuntimeError):
+    """The drawn lesion's plan (or an insertion to the trial's depth) was refused."""
+
+
 def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
               axis_in_plane_fusion: bool = False) -> dict[str, Any]:
-    rng = np.random.default_rng([seed, 11])
+    refusals: list[str] = []
+    for draw in range(MAX_DRAWS):
+        try:
+            row = _one_draw(seed, draw, depth_mm, updates, segmenter, axis_in_plane_fusion)
+        except _PlanRefusedError as exc:
+            refusals.append(str(exc))
+            continue
+        row["refused_draws"] = refusals
+        return row
+    raise RuntimeError(f"trial seed={seed}: {MAX_DRAWS} lesions drawn, every plan refused; last: {refusals[-1]}")
+
+
+def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: str | None,
+              axis_in_plane_fusion: bool) -> dict[str, Any]:
+    rng = np.random.default_rng([seed, 11] if draw == 0 else [seed, 11, draw])
     sc = Scenario(seed=seed, lesion=LesionSpec(center_patient_mm=random_lesion_centre(rng)),
                   step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
-                  source=f"tip-accuracy(seed={seed}, depth={depth_mm:.2f})")
+                  source=f"tip-accuracy(seed={seed}, draw={draw}, depth={depth_mm:.2f})")
     suite = suite_for_scenario(sc).start()
     estimates: list[ev.NeedleEstimate] = []
     try:
@@ -59,7 +83,8 @@ def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
             rest -= step
         w.submit(reqs[-1])
         if refused:
-            raise RuntimeError(f"trial seed={seed}: {refused[0]}")
+            w.stop()
+            raise _PlanRefusedError(f"trial seed={seed}, draw {draw}: {refused[0]}")
         t0 = time.time()
         while w.state is State.TRACKING and len(estimates) < updates and time.time() - t0 < 60:
             w.step()
@@ -69,7 +94,7 @@ def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
         suite.stop()
     tip_true = np.asarray(truth.tip_patient_mm)
     d_true = np.asarray(truth.T_patient_guide[:3, 2])
-    row: dict[str, Any] = {"seed": seed, "depth_mm": depth_mm, "n_estimates": len(estimates),
+    row: dict[str, Any] = {"seed": seed, "draw": draw, "depth_mm": depth_mm, "n_estimates": len(estimates),
                            "truth_tip_patient_mm": tip_true.tolist()}
     if estimates:
         e = estimates[-1]
