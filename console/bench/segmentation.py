@@ -6,7 +6,12 @@ Summary keys (DESIGN.md): ``axial_map50``, ``axial_map50_95``, ``refined_map50``
 Ultralytics AP integration), ``classical_*`` (the baseline) and ``forward_ms_median`` (network only).
 
 Extra options (KEY=VALUE): ``n=600`` test slices (``--quick``: 60), ``weights=PATH``,
-``cache=DIR`` (default out/segmentation), ``workers=2``, ``timing_runs=200``, ``threads=2``.
+``cache=DIR`` (default out/segmentation), ``workers=2``, ``timing_runs=200``, ``threads=2``, ``oracle=N``
+(default: all test slices; 0: none): the label's own rule applied to the noisy image by an oracle that knows the
+needle-free signal (:mod:`tracker_core.segmentation.label_oracle`), beside the model's best mask IoU per label
+on the same slices: ``oracle_{kind}_iou50_fraction`` / ``_iou75_fraction`` / ``_iou_mean`` and
+``unet_{kind}_iou50_fraction`` / ...: how much of the gap to a perfect score the data leave and how much is the
+model's.
 """
 
 from __future__ import annotations
@@ -22,6 +27,8 @@ import torch
 
 from tracker_core.segmentation import ClassicalSegmenter, evaluate_segmenter, load_needle_segmenter
 from tracker_core.segmentation.dataset import cached_set
+from tracker_core.segmentation.evaluate import EvalReport
+from tracker_core.segmentation.label_oracle import mask_iou, oracle_ious
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -81,9 +88,38 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     summary.update({"n_slices": len(ds), "n_axial": kinds.count("axial"), "n_refined": kinds.count("refined"),
                     "n_needle_free": int(sum(1 for m in masks if not m.any())), "torch_threads": threads,
                     "weights": str(seg.name), "image_shape": list(ds.images.shape[1:])})
+    n_oracle = int(ex.get("oracle", n))
+    if n_oracle > 0:
+        summary.update(_oracle_summary(unet, [int(m["index"]) for m in ds.meta[:n_oracle]]))  # type: ignore[call-overload]
     trials: list[dict[str, Any]] = []
     for model_name, rep in (("unet", unet), ("classical", classical)):
         for flavour, res in (("coco", rep.coco), ("yolo", rep.yolo)):
             for kind, vals in res.items():
                 trials.append({"model": model_name, "ap": flavour, "kind": kind, **vals})
     return {"trials": trials, "summary": summary}
+
+
+def _iou_stats(prefix: str, kind: str, ious: list[float]) -> dict[str, float]:
+    a = np.asarray(ious, dtype=np.float64)
+    if not a.size:
+        return {}
+    return {f"{prefix}_{kind}_iou50_fraction": round(float(np.mean(a >= 0.5)), 4),
+            f"{prefix}_{kind}_iou75_fraction": round(float(np.mean(a >= 0.75)), 4),
+            f"{prefix}_{kind}_iou_mean": round(float(a.mean()), 4)}
+
+
+def _oracle_summary(unet: EvalReport, indices: list[int]) -> dict[str, Any]:
+    """The oracle's IoU per labelled test slice, and the model's best detection IoU on the same slices."""
+    rows = oracle_ious("test", indices)
+    by_index = dict(enumerate(unet.samples))
+    out: dict[str, Any] = {"oracle_n_labels": len(rows)}
+    for kind in ("axial", "refined"):
+        mine = [r for r in rows if r.kind == kind]
+        model = []
+        for r in mine:
+            smp = by_index[indices.index(r.index)]
+            gt = smp.gt_masks[0]
+            model.append(max((mask_iou(d, gt) for d in smp.det_masks), default=0.0))
+        out.update(_iou_stats("oracle", kind, [r.iou for r in mine]))
+        out.update(_iou_stats("unet", kind, model))
+    return out

@@ -21,6 +21,7 @@ from .needle import Needle, NeedleError, infinite_cylinder_field, shaft_and_tip_
 from .phantom import Lesion, Phantom, PhantomError
 from .sequences import SequenceError, SequenceParams, bssfp_signal, gre_signal
 from .simulator import (
+    ARTIFACT_FLOOR_FRACTION,
     ARTIFACT_FRACTION,
     FIDUCIAL_RADIUS_MM,
     MRSimulator,
@@ -32,6 +33,7 @@ from .tip_field import TipBasis, tip_basis
 from .tissues import Tissue
 
 __all__ = [
+    "ARTIFACT_FLOOR_FRACTION",
     "ARTIFACT_FRACTION",
     "DELTA_CHI_TITANIUM",
     "FIDUCIAL_RADIUS_MM",

@@ -45,6 +45,8 @@ from .tissues import Tissue, relaxation_table
 FIDUCIAL_RADIUS_MM = 4.0
 #: Artifact label threshold: signal below this fraction of the needle-free background.
 ARTIFACT_FRACTION = 0.5
+#: ... where the needle-free background is above this fraction of the signal scale (no label in air).
+ARTIFACT_FLOOR_FRACTION = 0.02
 
 
 class SimulationError(ValueError):
@@ -510,7 +512,7 @@ class MRSimulator:
         n = rows * cols
         bg = np.hypot(np.bincount(owner[idx], sig.real.astype(np.float64), minlength=n),
                       np.bincount(owner[idx], sig.imag.astype(np.float64), minlength=n)) / ns
-        floor = 0.02 * self.signal_scale
+        floor = ARTIFACT_FLOOR_FRACTION * self.signal_scale
         img = clean.ravel().astype(np.float64)
         dark = np.zeros(n, dtype=bool)
         dark[region] = (bg[region] > floor) & (img[region] < ARTIFACT_FRACTION * bg[region])

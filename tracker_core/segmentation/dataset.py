@@ -134,6 +134,11 @@ class SyntheticSlice:
     """The needle artefact (the simulator's ``artifact_mask``); all False when the needle is not in the slice."""
     kind: str
     meta: dict[str, object] = field(default_factory=dict)
+    background: NDArray[np.float32] | None = None
+    """With ``generate_slice(..., background=True)`` and a needle in the slice: the same slice rendered without
+    the needle and without noise (the signal the label compares with); else None."""
+    background_floor: float | None = None
+    """The signal below which the label rule ignores a pixel (the simulator's floor), with ``background``."""
 
 
 def _direction(rng: np.random.Generator, theta_deg: float) -> NDArray[np.float64]:
@@ -144,9 +149,12 @@ def _direction(rng: np.random.Generator, theta_deg: float) -> NDArray[np.float64
     return np.array([math.sin(th) * math.cos(phi), math.sin(th) * math.sin(phi), sgn * math.cos(th)])
 
 
-def generate_slice(split: str, index: int, shape: tuple[int, int] = SHAPE) -> SyntheticSlice:
-    """Sample ``index`` of ``split``: deterministic from (split, index)."""
-    from tracker_core.mrsim import Lesion, MRSimulator, Needle, Phantom, SequenceParams
+def generate_slice(split: str, index: int, shape: tuple[int, int] = SHAPE, background: bool = False
+                   ) -> SyntheticSlice:
+    """Sample ``index`` of ``split``: deterministic from (split, index). ``background``: also render the slice
+    without the needle and noise (:attr:`SyntheticSlice.background`, for :mod:`.label_oracle`); the sample
+    itself is the same either way."""
+    from tracker_core.mrsim import ARTIFACT_FLOOR_FRACTION, Lesion, MRSimulator, Needle, Phantom, SequenceParams
 
     r = SPLITS[split]
     rng = np.random.default_rng(np.random.SeedSequence([SPLIT_SEED[split], int(index)]))
@@ -249,7 +257,13 @@ def generate_slice(split: str, index: int, shape: tuple[int, int] = SHAPE) -> Sy
         "fiducials_patient": None if fiducials is None else fiducials.tolist(),
         "noise_seed": noise_seed,
     }
-    return SyntheticSlice(image=np.asarray(res.image, dtype=np.float32), mask=mask, kind=kind, meta=meta)
+    bg = None
+    if background and not no_needle:
+        bg = np.asarray(sim.slice(pose, None, shape=shape, spacing=(sp, sp), thickness_mm=thickness, params=params,
+                                  fiducials_patient=fiducials, noise_seed=noise_seed).noise_free, dtype=np.float32)
+    floor = None if bg is None else ARTIFACT_FLOOR_FRACTION * sim.signal_scale
+    return SyntheticSlice(image=np.asarray(res.image, dtype=np.float32), mask=mask, kind=kind, meta=meta,
+                          background=bg, background_floor=floor)
 
 
 # ------------------------------------------------------------------------------------------------- datasets
