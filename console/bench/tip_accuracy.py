@@ -6,7 +6,7 @@ pre-op flow, the initial 10 mm insertion, a manual insertion to the trial's dept
 ``act_on_estimates=False`` until ``updates`` estimates (default 3) have arrived; the last one is scored.
 A drawn lesion whose plan is refused is replaced by the next draw for the same depth (``refused_draws``
 in the trial's row). Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
-(``ProcedureConfig.axis_in_plane_fusion``, off by default).
+(``ProcedureConfig.axis_in_plane_fusion``; default: its default, on).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class _PlanRefusedError(RuntimeError):
 
 
 def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
-              axis_in_plane_fusion: bool = False) -> dict[str, Any]:
+              axis_in_plane_fusion: bool = ProcedureConfig.axis_in_plane_fusion) -> dict[str, Any]:
     refusals: list[str] = []
     for draw in range(MAX_DRAWS):
         try:
@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     n = int(opts.get("trials", 3 if args.quick else 11))
     updates = int(opts.get("updates", 3))
     depths = np.linspace(*PAPER_DEPTHS_MM, n)
-    fusion = opts.get("axis_in_plane_fusion", "0")
+    fusion = opts.get("axis_in_plane_fusion", "1" if ProcedureConfig.axis_in_plane_fusion else "0")
     if fusion not in ("0", "1"):
         raise ValueError(f"axis_in_plane_fusion must be 0 or 1, got {fusion!r}")
     trials = [one_trial(args.seed * 1000 + i, float(d), updates, opts.get("segmenter"), fusion == "1")

@@ -105,9 +105,9 @@ class ProcedureConfig:
     fk_direction_sigma_deg: float = 3.0
     """Trust in the FK needle direction when the tracker fuses it with the image axis (0: no fusion). Fusion
     steadies the axis of a short needle but biases it toward the FK that skipped steps made wrong."""
-    axis_in_plane_fusion: bool = False
+    axis_in_plane_fusion: bool = True
     """``TrackerConfig.axis_in_plane_fusion`` (the refined mask's in-plane direction blended with the
-    cross-section axis) when ``tracker`` is not given: off by default, see its documentation."""
+    cross-section axis) when ``tracker`` is not given: on by default, see its documentation."""
     axis_sigma_deg: float = 1.5
     """1-σ error of one needle-axis estimate of a deep needle (docs/benchmarks.md, tracking core)."""
     centre_sigma_mm: float = 0.7

@@ -258,3 +258,36 @@ def test_cross_section_line_sets_the_in_plane_direction_by_inverse_variance() ->
         with pytest.raises(LocalizationError, match="through_plane_sigma_deg"):
             locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=line,
                           through_plane_sigma_deg=bad)
+
+
+@pytest.mark.parametrize("blend", ["prior", "cross_section_line"])
+def test_a_short_wide_artifact_leans_on_the_other_direction_more_than_a_long_thin_one(
+        blend: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """FIT_WIDTH_TILT: the fit's σ grows with width / length, so a 20 mm × 10 mm blob whose centre line runs
+    6° off the needle is pulled toward the second direction (the true one here) far more than with the fit's
+    standard error alone, while a 60 mm × 3 mm line hardly changes."""
+    import tracker_core.localization.locate as loc
+
+    entry, a = np.array([2.0, -4.0, 1.0]), unit(np.array([1.0, 0.3, 0.1]))
+    w = unit(np.cross(a, [0.0, 0.0, 1.0]))
+    n = unit(np.cross(a, w))
+    tilted = unit(a + np.tan(np.radians(6.0)) * w)  # what the mask shows
+    ang = lambda u, v: float(np.degrees(np.arccos(min(1.0, abs(float(u @ v))))))  # noqa: E731
+
+    def error(length: float, radius: float, k: float) -> float:
+        monkeypatch.setattr(loc, "FIT_WIDTH_TILT", k)
+        pose = SlicePose.from_normal(entry + 0.5 * length * a, n, read_hint=a)
+        T = pose.T_patient_pixel(SHAPE, SPACING)
+        mask = bar_mask(pose, entry, entry + length * tilted, radius)
+        if blend == "prior":
+            est = locate_needle(mask, T, tip_offset=ZERO, prior=NeedlePrior(entry, a, length),
+                                prior_direction_sigma_deg=3.0)
+        else:
+            est = locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=(entry, a),
+                                through_plane_sigma_deg=3.0)
+        return ang(est.axis_patient, a)
+
+    wide_before, wide_after = error(20.0, 5.0, 0.0), error(20.0, 5.0, 0.25)
+    assert wide_after < 0.6 * wide_before
+    thin_before, thin_after = error(60.0, 1.5, 0.0), error(60.0, 1.5, 0.25)
+    assert thin_after <= thin_before + 1e-9 and thin_before - thin_after < 1.0

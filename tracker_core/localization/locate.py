@@ -41,6 +41,13 @@ own standard error when the fit is blended with another direction: the artifact'
 the fit's residuals do not show (a short, wide bloom; a side lobe). Measured: 1.2–1.9° rms in-plane error
 over two sets of 11 tip-accuracy insertions (docs/tracking.md, "Localisation", step 5)."""
 
+FIT_WIDTH_TILT = 0.25
+"""The part of the centre-line fit's in-plane direction error that grows with the artifact's shape: 1-σ
+``atan(FIT_WIDTH_TILT · width / length)``, in quadrature with the fit's standard error, in both blends. A short,
+wide artifact is a blob whose outline, lopsided by a slab that does not quite hold the needle, tilts its centre
+line by far more than the fit's residuals show: 5–34° measured at 17–25 mm long and 9–11 mm wide, 3–6 times the
+fit's own standard error (docs/tracking.md). 0: the standard error alone, as before."""
+
 
 def _onto_line_out_of_plane(xs_line: tuple[FloatArray, FloatArray], a: FloatArray, n: FloatArray,
                             points: tuple[FloatArray, ...]) -> list[FloatArray] | None:
@@ -84,6 +91,13 @@ def combine_confidence(terms: Mapping[str, float], weights: Mapping[str, float] 
         num += w * float(np.log(np.clip(v, 1e-6, 1.0)))
         den += w
     return float(np.exp(num / den)) if den > 0 else 0.0
+
+
+def _shape_sigma_rad(line: MaskLine) -> float:
+    """The shape term of the centre-line fit's direction error (:data:`FIT_WIDTH_TILT`), radians."""
+    if FIT_WIDTH_TILT <= 0 or not (np.isfinite(line.width_mm) and line.length_mm > 0):
+        return 0.0
+    return float(np.arctan(FIT_WIDTH_TILT * line.width_mm / line.length_mm))
 
 
 def locate_needle(
@@ -158,10 +172,11 @@ def locate_needle(
     if (xs_line is not None and through_plane_sigma_deg is not None and np.isfinite(line.direction_sigma_rad)
             and _line_in_slab(xs_line, line, through_plane_max_mm)):
         blend = (xs_line[1], float(np.radians(through_plane_sigma_deg)))
-        fit_sigma = float(np.hypot(line.direction_sigma_rad, np.radians(FIT_DIRECTION_FLOOR_DEG)))
+        fit_sigma = float(np.hypot(np.hypot(line.direction_sigma_rad, np.radians(FIT_DIRECTION_FLOOR_DEG)),
+                                   _shape_sigma_rad(line)))
     elif prior is not None and prior_direction_sigma_deg is not None and np.isfinite(line.direction_sigma_rad):
         blend = (prior.direction_patient, float(np.radians(max(prior_direction_sigma_deg, 1e-3))))
-        fit_sigma = float(line.direction_sigma_rad)
+        fit_sigma = float(np.hypot(line.direction_sigma_rad, _shape_sigma_rad(line)))
     if blend is not None:
         n_pl = line.normal_patient
         p_in = blend[0] - float(blend[0] @ n_pl) * n_pl

@@ -109,14 +109,18 @@ class TrackerConfig:
     variance, so a short baseline (shallow needle) leans on the kinematics and a long one on the image."""
     cross_section_sigma_mm: float = 0.7
     """Uncertainty of one cross-section centre (artifact lopsidedness, pixel quantisation)."""
-    axis_in_plane_fusion: bool = False
+    axis_in_plane_fusion: bool = True
     """Blend the refined mask's in-plane direction with the cross-section axis projected into the slice, by
-    inverse variance (``locate_needle(through_plane_sigma_deg=...)``): the mask's centre-line fit alone tilts
-    with a short, wide artifact (up to 10° measured), the axis through two centres far apart does not. Off by
-    default: on a still needle it cut the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean (two sets of 11
-    insertions), but over 100 + 100 hit-rate biopsies it hit no more lesions and gave 5 false successes
-    against 2 (docs/benchmarks.md). Off: only the axis's out-of-plane slope is used (the mask sets the
-    in-plane direction, blended with the prediction at ``prior_direction_sigma_deg``)."""
+    inverse variance (``locate_needle(through_plane_sigma_deg=...)``), in place of the blend with the predicted
+    needle. The mask's centre line alone tilts with a short, wide artifact (5–34° measured on 17–25 mm × 10 mm
+    masks), the axis through two centres far apart does not; the fit's σ grows with the mask's width / length
+    (``tracker_core.localization.locate.FIT_WIDTH_TILT``), so a blob leans on the cross-sections and a long thin
+    line on itself. On since the twelfth session: with guide joints that skipped (the FK 2–6° off), needles
+    inserted 10 → 55 mm with the estimates not acted on, the mean axis error fell from 5.2° to 1.7° (six seeds,
+    every one better; docs/benchmarks.md). Before the width term it was measured off: on a still needle it cut
+    the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean, but over 100 + 100 hit-rate biopsies it hit no more
+    lesions and gave 5 false successes against 2. Off: only the axis's out-of-plane slope is used (the mask sets
+    the in-plane direction, blended with the prediction at ``prior_direction_sigma_deg``)."""
     reestimate_baseline_gain: float = 1.5
     """Re-estimate the orientation when the cross-sections could now be this many times farther apart
     than when the axis was last estimated (the needle went deeper: a better axis is available)."""
