@@ -16,6 +16,7 @@ BENCHES: dict[str, str] = {
     "segmentation": "console.bench.segmentation",
     "tip-accuracy": "console.bench.tip_accuracy",
     "hit-rate": "console.bench.hit_rate",
+    "axis-insertion": "console.bench.axis_insertion",
     "timing": "console.bench.timing",
     "fluoro": "console.bench.fluoro",
     "robot-link": "robot_link.link_bench",

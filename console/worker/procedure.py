@@ -41,7 +41,7 @@ from robot_link import (
 )
 from robot_link.model_config import DEFAULT_ROBOT_CONFIG, RobotModelConfig
 from tracker_core.geometry import FloatArray, SlicePose, invert_transform, transform_points, transform_vectors
-from tracker_core.localization import NeedlePrior
+from tracker_core.localization import FIT_WIDTH_TILT, NeedlePrior
 from tracker_core.scanner import AccessIClient, ImageStream, ScannerError, ScannerFrame, ScannerTimeout, load_licence
 from tracker_core.tracking import AxisEvent, EstimateEvent, MissEvent, ThreeSliceTracker, TrackerConfig
 from tracker_core.volume import Volume
@@ -108,6 +108,9 @@ class ProcedureConfig:
     axis_in_plane_fusion: bool = True
     """``TrackerConfig.axis_in_plane_fusion`` (the refined mask's in-plane direction blended with the
     cross-section axis) when ``tracker`` is not given: on by default, see its documentation."""
+    fit_width_tilt: float = FIT_WIDTH_TILT
+    """``TrackerConfig.fit_width_tilt`` when ``tracker`` is not given (the refined mask's width / length in its
+    direction's σ)."""
     axis_sigma_deg: float = 1.5
     """1-σ error of one needle-axis estimate of a deep needle (docs/benchmarks.md, tracking core)."""
     centre_sigma_mm: float = 0.7
@@ -955,7 +958,8 @@ class BiopsyProcedure:
 
         return TrackerConfig(planner=PlannerConfig(cross_section_mode=self.config.cross_section_mode),  # type: ignore[arg-type]
                              prior_direction_sigma_deg=self.config.fk_direction_sigma_deg,
-                             axis_in_plane_fusion=self.config.axis_in_plane_fusion)
+                             axis_in_plane_fusion=self.config.axis_in_plane_fusion,
+                             fit_width_tilt=self.config.fit_width_tilt)
 
     def _load_segmenter(self) -> Any:
         if self._segmenter is None:

@@ -17,6 +17,7 @@ from tracker_core.localization import (
     locate_needle,
 )
 from tracker_core.localization.tip_offset import COLUMNS, READOUTS
+from tracker_core.tracking import TrackerConfig, TrackerError
 
 from .synthetic import SHAPE, SPACING, bar_mask, random_direction, unit
 
@@ -261,13 +262,10 @@ def test_cross_section_line_sets_the_in_plane_direction_by_inverse_variance() ->
 
 
 @pytest.mark.parametrize("blend", ["prior", "cross_section_line"])
-def test_a_short_wide_artifact_leans_on_the_other_direction_more_than_a_long_thin_one(
-        blend: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_short_wide_artifact_leans_on_the_other_direction_more_than_a_long_thin_one(blend: str) -> None:
     """FIT_WIDTH_TILT: the fit's σ grows with width / length, so a 20 mm × 10 mm blob whose centre line runs
     6° off the needle is pulled toward the second direction (the true one here) far more than with the fit's
     standard error alone, while a 60 mm × 3 mm line hardly changes."""
-    import tracker_core.localization.locate as loc
-
     entry, a = np.array([2.0, -4.0, 1.0]), unit(np.array([1.0, 0.3, 0.1]))
     w = unit(np.cross(a, [0.0, 0.0, 1.0]))
     n = unit(np.cross(a, w))
@@ -275,19 +273,25 @@ def test_a_short_wide_artifact_leans_on_the_other_direction_more_than_a_long_thi
     ang = lambda u, v: float(np.degrees(np.arccos(min(1.0, abs(float(u @ v))))))  # noqa: E731
 
     def error(length: float, radius: float, k: float) -> float:
-        monkeypatch.setattr(loc, "FIT_WIDTH_TILT", k)
         pose = SlicePose.from_normal(entry + 0.5 * length * a, n, read_hint=a)
         T = pose.T_patient_pixel(SHAPE, SPACING)
         mask = bar_mask(pose, entry, entry + length * tilted, radius)
         if blend == "prior":
             est = locate_needle(mask, T, tip_offset=ZERO, prior=NeedlePrior(entry, a, length),
-                                prior_direction_sigma_deg=3.0)
+                                prior_direction_sigma_deg=3.0, fit_width_tilt=k)
         else:
             est = locate_needle(mask, T, tip_offset=ZERO, direction_hint=a, through_plane_line=(entry, a),
-                                through_plane_sigma_deg=3.0)
+                                through_plane_sigma_deg=3.0, fit_width_tilt=k)
         return ang(est.axis_patient, a)
 
     wide_before, wide_after = error(20.0, 5.0, 0.0), error(20.0, 5.0, 0.25)
     assert wide_after < 0.6 * wide_before
     thin_before, thin_after = error(60.0, 1.5, 0.0), error(60.0, 1.5, 0.25)
     assert thin_after <= thin_before + 1e-9 and thin_before - thin_after < 1.0
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(LocalizationError, match="fit_width_tilt"):
+            locate_needle(bar_mask(SlicePose.from_normal(entry, n, read_hint=a), entry, entry + 20 * a, 2.0),
+                          SlicePose.from_normal(entry, n, read_hint=a).T_patient_pixel(SHAPE, SPACING),
+                          tip_offset=ZERO, direction_hint=a, fit_width_tilt=bad)
+        with pytest.raises(TrackerError, match="fit_width_tilt"):
+            TrackerConfig(fit_width_tilt=bad)

@@ -6,7 +6,7 @@ Public face (DESIGN.md)::
     est.tip_patient, est.entry_patient, est.axis_patient, est.confidence
 """
 
-from .locate import B0_PATIENT_HFS, CONFIDENCE_WEIGHTS, combine_confidence, locate_needle
+from .locate import B0_PATIENT_HFS, CONFIDENCE_WEIGHTS, FIT_WIDTH_TILT, combine_confidence, locate_needle
 from .mask_line import MaskLine, check_mask, fit_mask_line, mask_points_patient
 from .needle_types import LocalizationError, NeedleEstimate, NeedlePrior
 from .tip_offset import (
@@ -24,6 +24,7 @@ __all__ = [
     "B0_PATIENT_HFS",
     "CONFIDENCE_WEIGHTS",
     "DEFAULT_TABLE_PATH",
+    "FIT_WIDTH_TILT",
     "READOUTS",
     "LocalizationError",
     "MaskLine",

@@ -42,11 +42,12 @@ the fit's residuals do not show (a short, wide bloom; a side lobe). Measured: 1.
 over two sets of 11 tip-accuracy insertions (docs/tracking.md, "Localisation", step 5)."""
 
 FIT_WIDTH_TILT = 0.25
-"""The part of the centre-line fit's in-plane direction error that grows with the artifact's shape: 1-σ
-``atan(FIT_WIDTH_TILT · width / length)``, in quadrature with the fit's standard error, in both blends. A short,
-wide artifact is a blob whose outline, lopsided by a slab that does not quite hold the needle, tilts its centre
-line by far more than the fit's residuals show: 5–34° measured at 17–25 mm long and 9–11 mm wide, 3–6 times the
-fit's own standard error (docs/tracking.md). 0: the standard error alone, as before."""
+"""Default ``fit_width_tilt``: the part of the centre-line fit's in-plane direction error that grows with the
+artifact's shape, 1-σ ``atan(fit_width_tilt · width / length)``, in quadrature with the fit's standard error,
+in both blends. A short, wide artifact is a blob whose outline, lopsided by a slab that does not quite hold the
+needle, tilts its centre line by far more than the fit's residuals show: 5–34° measured at 17–25 mm long and
+9–11 mm wide, 3–6 times the fit's own standard error (docs/tracking.md, "Localisation", step 5). 0: the standard
+error alone, as before the twelfth session."""
 
 
 def _onto_line_out_of_plane(xs_line: tuple[FloatArray, FloatArray], a: FloatArray, n: FloatArray,
@@ -93,11 +94,11 @@ def combine_confidence(terms: Mapping[str, float], weights: Mapping[str, float] 
     return float(np.exp(num / den)) if den > 0 else 0.0
 
 
-def _shape_sigma_rad(line: MaskLine) -> float:
+def _shape_sigma_rad(line: MaskLine, width_tilt: float) -> float:
     """The shape term of the centre-line fit's direction error (:data:`FIT_WIDTH_TILT`), radians."""
-    if FIT_WIDTH_TILT <= 0 or not (np.isfinite(line.width_mm) and line.length_mm > 0):
+    if width_tilt <= 0 or not (np.isfinite(line.width_mm) and line.length_mm > 0):
         return 0.0
-    return float(np.arctan(FIT_WIDTH_TILT * line.width_mm / line.length_mm))
+    return float(np.arctan(width_tilt * line.width_mm / line.length_mm))
 
 
 def locate_needle(
@@ -114,6 +115,7 @@ def locate_needle(
     through_plane_max_mm: float | None = None,
     through_plane_sigma_deg: float | None = None,
     prior_direction_sigma_deg: float | None = None,
+    fit_width_tilt: float | None = None,
     max_gap_mm: float | None = None,
 ) -> NeedleEstimate:
     """Physical entry, tip and axis (patient LPS mm) of the needle in one refined slice's mask.
@@ -145,6 +147,8 @@ def locate_needle(
       inverse-variance blend of the mask's centre-line fit (its standard error from the fit) and the
       prior's direction projected into the slice: a short, wide artifact leans on the kinematics, a long
       thin one on the image.
+    * ``fit_width_tilt``: in both blends the fit's σ includes ``atan(fit_width_tilt · width / length)`` of the
+      mask (default :data:`FIT_WIDTH_TILT`; 0: the fit's standard error alone).
     """
     T = check_affine(T_patient_pixel, "T_patient_pixel")
     if prior is not None and not isinstance(prior, NeedlePrior):
@@ -168,15 +172,18 @@ def locate_needle(
     if through_plane_sigma_deg is not None and not (np.isfinite(through_plane_sigma_deg)
                                                     and through_plane_sigma_deg > 0):
         raise LocalizationError(f"through_plane_sigma_deg must be > 0, got {through_plane_sigma_deg}")
+    width_tilt = FIT_WIDTH_TILT if fit_width_tilt is None else float(fit_width_tilt)
+    if not (np.isfinite(width_tilt) and width_tilt >= 0):
+        raise LocalizationError(f"fit_width_tilt must be finite and >= 0, got {fit_width_tilt}")
     blend: tuple[FloatArray, float] | None = None  # (direction, its σ in rad) the fit is blended with
     if (xs_line is not None and through_plane_sigma_deg is not None and np.isfinite(line.direction_sigma_rad)
             and _line_in_slab(xs_line, line, through_plane_max_mm)):
         blend = (xs_line[1], float(np.radians(through_plane_sigma_deg)))
         fit_sigma = float(np.hypot(np.hypot(line.direction_sigma_rad, np.radians(FIT_DIRECTION_FLOOR_DEG)),
-                                   _shape_sigma_rad(line)))
+                                   _shape_sigma_rad(line, width_tilt)))
     elif prior is not None and prior_direction_sigma_deg is not None and np.isfinite(line.direction_sigma_rad):
         blend = (prior.direction_patient, float(np.radians(max(prior_direction_sigma_deg, 1e-3))))
-        fit_sigma = float(np.hypot(line.direction_sigma_rad, _shape_sigma_rad(line)))
+        fit_sigma = float(np.hypot(line.direction_sigma_rad, _shape_sigma_rad(line, width_tilt)))
     if blend is not None:
         n_pl = line.normal_patient
         p_in = blend[0] - float(blend[0] @ n_pl) * n_pl

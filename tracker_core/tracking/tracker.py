@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from tracker_core.geometry import FloatArray, SlicePose, check_affine
 from tracker_core.localization import (
+    FIT_WIDTH_TILT,
     LocalizationError,
     NeedleEstimate,
     NeedlePrior,
@@ -121,6 +122,9 @@ class TrackerConfig:
     the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean, but over 100 + 100 hit-rate biopsies it hit no more
     lesions and gave 5 false successes against 2. Off: only the axis's out-of-plane slope is used (the mask sets
     the in-plane direction, blended with the prediction at ``prior_direction_sigma_deg``)."""
+    fit_width_tilt: float = FIT_WIDTH_TILT
+    """``locate_needle(fit_width_tilt=...)``: how much the refined mask's width / length widens its centre-line
+    fit's direction σ in the in-plane blends (0: the fit's standard error alone)."""
     reestimate_baseline_gain: float = 1.5
     """Re-estimate the orientation when the cross-sections could now be this many times farther apart
     than when the axis was last estimated (the needle went deeper: a better axis is available)."""
@@ -202,6 +206,8 @@ class TrackerConfig:
             raise TrackerError(f"reacquire_after_misses must be >= 0, got {self.reacquire_after_misses}")
         if not (np.isfinite(self.tip_retreat_step_mm) and self.tip_retreat_step_mm >= 0):
             raise TrackerError(f"tip_retreat_step_mm must be finite and >= 0, got {self.tip_retreat_step_mm}")
+        if not (np.isfinite(self.fit_width_tilt) and self.fit_width_tilt >= 0):
+            raise TrackerError(f"fit_width_tilt must be finite and >= 0, got {self.fit_width_tilt}")
         if self.max_tip_retreats < 0:
             raise TrackerError(f"max_tip_retreats must be >= 0, got {self.max_tip_retreats}")
 
@@ -628,7 +634,8 @@ class ThreeSliceTracker:
                                 through_plane_line=line,
                                 through_plane_max_mm=0.5 * self.config.planner.thickness_mm,
                                 through_plane_sigma_deg=line_sigma_deg,
-                                prior_direction_sigma_deg=self.config.prior_direction_sigma_deg or None)
+                                prior_direction_sigma_deg=self.config.prior_direction_sigma_deg or None,
+                                fit_width_tilt=self.config.fit_width_tilt)
         except LocalizationError as err:
             return None, f"refined slice: {err}"
         return est, ""
