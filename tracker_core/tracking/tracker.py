@@ -116,12 +116,15 @@ class TrackerConfig:
     needle. The mask's centre line alone tilts with a short, wide artifact (5–34° measured on 17–25 mm × 10 mm
     masks), the axis through two centres far apart does not; the fit's σ grows with the mask's width / length
     (``tracker_core.localization.locate.FIT_WIDTH_TILT``), so a blob leans on the cross-sections and a long thin
-    line on itself. On since the twelfth session: with guide joints that skipped (the FK 2–6° off), needles
-    inserted 10 → 55 mm with the estimates not acted on, the mean axis error fell from 5.2° to 1.7° (six seeds,
-    every one better; docs/benchmarks.md). Before the width term it was measured off: on a still needle it cut
-    the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean, but over 100 + 100 hit-rate biopsies it hit no more
-    lesions and gave 5 false successes against 2. Off: only the axis's out-of-plane slope is used (the mask sets
-    the in-plane direction, blended with the prediction at ``prior_direction_sigma_deg``)."""
+    line on itself. On since the twelfth session (``bench axis-insertion``: needles of six hit-rate scenarios
+    inserted 10 → 55 mm, the estimates not acted on): the mean axis error of 198 estimates fell from 5.8° to
+    1.9° (p90 12.3° → 3.3°), better in each seed, where the FK's own direction was only 0.4° off: the error was
+    the mask's, and in the closed loop it re-referenced the FK wrong. Before the width term the blend alone was
+    measured off: on a still needle it cut the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean, but over
+    100 + 100 hit-rate biopsies it hit no more lesions and gave 5 false successes against 2 (with both, the
+    twelfth session's 100 + 100: 99 % / 86 %, 2 false; docs/benchmarks.md). Off: only the axis's out-of-plane
+    slope is used (the mask sets the in-plane direction, blended with the prediction at
+    ``prior_direction_sigma_deg``)."""
     fit_width_tilt: float = FIT_WIDTH_TILT
     """``locate_needle(fit_width_tilt=...)``: how much the refined mask's width / length widens its centre-line
     fit's direction σ in the in-plane blends (0: the fit's standard error alone)."""
