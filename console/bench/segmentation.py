@@ -27,8 +27,8 @@ import torch
 
 from tracker_core.segmentation import ClassicalSegmenter, evaluate_segmenter, load_needle_segmenter
 from tracker_core.segmentation.dataset import cached_set
-from tracker_core.segmentation.evaluate import EvalReport
-from tracker_core.segmentation.label_oracle import mask_iou, oracle_ious
+from tracker_core.segmentation.evaluate import EvalReport, mask_iou
+from tracker_core.segmentation.label_oracle import oracle_ious
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -119,7 +119,7 @@ def _oracle_summary(unet: EvalReport, indices: list[int]) -> dict[str, Any]:
         for r in mine:
             smp = by_index[indices.index(r.index)]
             gt = smp.gt_masks[0]
-            model.append(max((mask_iou(d, gt) for d in smp.det_masks), default=0.0))
+            model.append(float(mask_iou([gt], smp.det_masks).max(initial=0.0)))
         out.update(_iou_stats("oracle", kind, [r.iou for r in mine]))
         out.update(_iou_stats("unet", kind, model))
     return out

@@ -7,7 +7,8 @@ import pytest
 
 from tracker_core.mrsim import ARTIFACT_FRACTION
 from tracker_core.segmentation.dataset import generate_slice
-from tracker_core.segmentation.label_oracle import mask_iou, oracle_ious, oracle_mask
+from tracker_core.segmentation.evaluate import mask_iou
+from tracker_core.segmentation.label_oracle import oracle_ious, oracle_mask
 
 
 def _first_labelled(split: str = "test", kind: str | None = None, start: int = 0) -> int:
@@ -58,6 +59,6 @@ def test_the_oracle_finds_nothing_without_a_needle_and_refuses_mismatched_shapes
     # An image dark exactly inside the label gives the label back (but for the few label pixels whose needle-free
     # signal the simulator's coarser label render put above the floor and this render below it).
     dark = np.where(s.mask, 0.0, s.background)
-    assert mask_iou(oracle_mask(dark, s.background, s.mask, s.background_floor, reach_px=0), s.mask) > 0.9
+    assert mask_iou([s.mask], [oracle_mask(dark, s.background, s.mask, s.background_floor, reach_px=0)])[0, 0] > 0.9
     with pytest.raises(ValueError, match="shapes differ"):
         oracle_mask(s.image[:-1], s.background, s.mask, s.background_floor)

@@ -22,6 +22,7 @@ from scipy import ndimage
 from tracker_core.mrsim import ARTIFACT_FRACTION
 
 from .dataset import generate_slice
+from .evaluate import mask_iou
 
 
 def oracle_mask(image: NDArray[np.floating], background: NDArray[np.floating], label: NDArray[np.bool_],
@@ -43,11 +44,6 @@ def oracle_mask(image: NDArray[np.floating], background: NDArray[np.floating], l
     return np.asarray(np.isin(comp, keep) & near)
 
 
-def mask_iou(a: NDArray[np.bool_], b: NDArray[np.bool_]) -> float:
-    union = int(np.count_nonzero(a | b))
-    return float(np.count_nonzero(a & b)) / union if union else 0.0
-
-
 @dataclass(frozen=True)
 class OracleRow:
     index: int
@@ -65,5 +61,6 @@ def oracle_ious(split: str, indices: Iterable[int], reach_px: int = 3) -> list[O
         if smp.background is None or smp.background_floor is None or not smp.mask.any():
             continue
         o = oracle_mask(smp.image, smp.background, smp.mask, smp.background_floor, reach_px)
-        rows.append(OracleRow(int(i), smp.kind, int(np.count_nonzero(smp.mask)), mask_iou(o, smp.mask)))
+        iou = float(mask_iou([smp.mask], [o])[0, 0])
+        rows.append(OracleRow(int(i), smp.kind, int(np.count_nonzero(smp.mask)), iou))
     return rows
