@@ -430,10 +430,11 @@ def test_before_any_reference_a_tip_far_beyond_the_fk_tip_is_limited_and_not_mad
 
 
 def _advancing(world: World, fk_short_mm: float, step_mm: float, n: int,
-               blobs: tuple[tuple[np.ndarray, float], ...] = ()) -> list[EstimateEvent]:
+               blobs: tuple[tuple[np.ndarray, float], ...] = (),
+               in_plane_fusion: bool = TrackerConfig.axis_in_plane_fusion) -> list[EstimateEvent]:
     """``n`` estimates of a needle inserted ``step_mm`` before each, with the odometer (and the FK depth)
     ``fk_short_mm`` behind the real depth, and no reference yet."""
-    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, axis_in_plane_fusion=in_plane_fusion)
     p = _fk_prior(world, 1.0, 1.0)
 
     def prior() -> NeedlePrior:
@@ -455,11 +456,16 @@ def test_tips_far_beyond_the_fk_tip_that_advance_with_the_insertion_are_believed
     # The guide lost steps while it moved back along the needle (the alignment): the real needle is 4.5 mm
     # deeper than the FK says. Its tips are limited at first, then, having moved with the odometer by 4 mm
     # at a steady offset, believed; the reference they make is the real one.
+    # The mask's own in-plane direction (no blend with the cross-section axis): the believed tips within 1 mm.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
+    evs = _advancing(world, fk_short_mm=4.5, step_mm=2.0, n=5, in_plane_fusion=False)
+    assert [e.estimate.tip_source for e in evs] == ["kinematics", "kinematics", "image", "image", "image"]
+    assert max(_tip_error_at(e, world, 2.0 * (len(evs) - 1 - k)) for k, e in enumerate(evs[2:], 2)) < 1.0
+    # The default, blended with a cross-section axis that leans a little on the 1° FK: the same verdicts, the
+    # believed tips within 1.25 mm (measured 1.10 mm), against the 4.5 mm the FK is short by.
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
     evs = _advancing(world, fk_short_mm=4.5, step_mm=2.0, n=5)
     assert [e.estimate.tip_source for e in evs] == ["kinematics", "kinematics", "image", "image", "image"]
-    # Within 1.25 mm of the real tips (measured 1.10 mm with the in-plane blend, < 1 mm without), against the
-    # 4.5 mm the FK is short by.
     assert max(_tip_error_at(e, world, 2.0 * (len(evs) - 1 - k)) for k, e in enumerate(evs[2:], 2)) < 1.25
 
 
@@ -696,13 +702,15 @@ def _axis_error_deg(ev: EstimateEvent, world: World) -> float:
     return float(np.degrees(np.arccos(min(c, 1.0))))
 
 
-def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_plane_from_prior() -> None:
+@pytest.mark.parametrize("in_plane_fusion", [False, True])
+def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_plane_from_prior(
+        in_plane_fusion: bool) -> None:
     """After a re-orientation the first refined frame is in a plane planned from the FK alone: one oblique slice
     does not see the needle's direction out of that plane, so the estimate keeps the FK's error there and is
     flagged (the console does not steer on it); once the cross-sections gave an axis, estimates are not."""
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 45.0, seed=7)
-    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=1), tip_offset=ZERO,
-                            prior=_fk_prior(world, 0.0, 0.0))
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(full_every=1, axis_in_plane_fusion=in_plane_fusion),
+                            tip_offset=ZERO, prior=_fk_prior(world, 0.0, 0.0))
     first = _track_to_estimate(trk, world)
     assert first.path == "full" and not first.interim and not first.plane_from_prior
     # The guide moved and lost steps on the way: the FK is now 1.5 mm and 4° off the real needle.
@@ -731,8 +739,10 @@ def test_an_interim_estimate_before_any_image_axis_since_a_guide_move_is_marked_
                                     - np.arcsin(np.clip(world.direction @ n, -1, 1)))))
     assert out_of_plane_error_deg(early) > 0.8  # (measured 1.05° and 0.24°)
     assert out_of_plane_error_deg(early) > 3.0 * out_of_plane_error_deg(later)
-    # In all (measured 1.25° → 0.64° with the default in-plane blend, whose axis leans a little on the 4° FK).
-    assert _axis_error_deg(early, world) > 1.5 * _axis_error_deg(later, world)
+    if not in_plane_fusion:
+        assert _axis_error_deg(early, world) > 2.0 * _axis_error_deg(later, world)
+    else:  # in all: 1.25° → 0.64° measured, the blended axis leaning a little on the 4° FK
+        assert _axis_error_deg(early, world) > 1.5 * _axis_error_deg(later, world)
 
 
 class BlindAxialSegmenter(ThresholdSegmenter):
