@@ -28,6 +28,7 @@ from .simulator import (
     NeedleTruth,
     SimulationError,
     SliceResult,
+    artifact_dark,
 )
 from .tip_field import TipBasis, tip_basis
 from .tissues import Tissue
@@ -52,6 +53,7 @@ __all__ = [
     "SliceResult",
     "TipBasis",
     "Tissue",
+    "artifact_dark",
     "bssfp_signal",
     "dipole_field",
     "fat_shift_hz",

@@ -49,6 +49,12 @@ ARTIFACT_FRACTION = 0.5
 ARTIFACT_FLOOR_FRACTION = 0.02
 
 
+def artifact_dark(signal: np.ndarray, background: np.ndarray, floor: float) -> np.ndarray:
+    """The label's rule, pixel by pixel: ``signal`` below :data:`ARTIFACT_FRACTION` of the needle-free
+    ``background``, where the background is above ``floor`` (:data:`ARTIFACT_FLOOR_FRACTION` · signal scale)."""
+    return np.asarray((background > floor) & (signal < ARTIFACT_FRACTION * background))
+
+
 class SimulationError(ValueError):
     """Input the simulator refuses (a needle outside the field of view, bad sizes, bad transforms)."""
 
@@ -515,7 +521,7 @@ class MRSimulator:
         floor = ARTIFACT_FLOOR_FRACTION * self.signal_scale
         img = clean.ravel().astype(np.float64)
         dark = np.zeros(n, dtype=bool)
-        dark[region] = (bg[region] > floor) & (img[region] < ARTIFACT_FRACTION * bg[region])
+        dark[region] = artifact_dark(img[region], bg[region], floor)
         dark2 = dark.reshape(rows, cols)
         seeds = (metal > 0) & dark2
         if not seeds.any():

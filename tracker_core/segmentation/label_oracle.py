@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from tracker_core.mrsim import ARTIFACT_FRACTION
+from tracker_core.mrsim import artifact_dark
 
 from .dataset import generate_slice
 from .evaluate import mask_iou
@@ -36,11 +36,11 @@ def oracle_mask(image: NDArray[np.floating], background: NDArray[np.floating], l
                          f"label {lab_gt.shape}")
     if not lab_gt.any():
         return np.zeros(img.shape, dtype=bool)
-    dark = (bg > floor) & (img < ARTIFACT_FRACTION * bg)
+    dark = artifact_dark(img, bg, floor)
     comp, _ = ndimage.label(dark, structure=np.ones((3, 3), dtype=bool))
     keep = np.unique(comp[lab_gt])
     keep = keep[keep > 0]
-    near = ndimage.binary_dilation(lab_gt, iterations=max(0, int(reach_px))) if reach_px > 0 else lab_gt
+    near = ndimage.binary_dilation(lab_gt, iterations=int(reach_px)) if reach_px > 0 else lab_gt
     return np.asarray(np.isin(comp, keep) & near)
 
 
