@@ -61,8 +61,10 @@ def one_trial(seed: int, steps: int, step_mm: float, estimates: int, fusion: boo
             w.submit(r)
         if w.state is not State.TRACKING:
             raise RuntimeError(f"trial seed={seed}: the procedure did not start tracking (state {w.state.name})")
-        _, d_fk, _ = proc._believed_needle()
-        fk_err = _angle_deg(d_fk, suite.robot.truth().T_patient_guide[:3, 2])
+        truth = suite.robot.truth()
+        assert proc.T_patient_robot is not None  # registered: the procedure is tracking
+        guide_fk = proc.robot_model.guide_pose(proc.robot_model.from_steps(truth.q_believed))
+        fk_err = _angle_deg(proc.T_patient_robot[:3, :3] @ guide_fk[:3, 2], truth.T_patient_guide[:3, 2])
         for k in range(steps + 1):
             n0, t0 = len(got), time.time()
             while w.state is State.TRACKING and len(got) < n0 + estimates and time.time() - t0 < 60:

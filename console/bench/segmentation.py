@@ -111,15 +111,12 @@ def _iou_stats(prefix: str, kind: str, ious: list[float]) -> dict[str, float]:
 def _oracle_summary(unet: EvalReport, indices: list[int]) -> dict[str, Any]:
     """The oracle's IoU per labelled test slice, and the model's best detection IoU on the same slices."""
     rows = oracle_ious("test", indices)
-    by_index = dict(enumerate(unet.samples))
+    sample_of = {index: smp for index, smp in zip(indices, unet.samples, strict=False)}
     out: dict[str, Any] = {"oracle_n_labels": len(rows)}
     for kind in ("axial", "refined"):
         mine = [r for r in rows if r.kind == kind]
-        model = []
-        for r in mine:
-            smp = by_index[indices.index(r.index)]
-            gt = smp.gt_masks[0]
-            model.append(float(mask_iou([gt], smp.det_masks).max(initial=0.0)))
+        model = [float(mask_iou(sample_of[r.index].gt_masks, sample_of[r.index].det_masks).max(initial=0.0))
+                 for r in mine]
         out.update(_iou_stats("oracle", kind, [r.iou for r in mine]))
         out.update(_iou_stats("unet", kind, model))
     return out
