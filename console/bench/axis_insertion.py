@@ -2,10 +2,11 @@
 
 A paired diagnostic of the estimator, not a biopsy. Each trial is the hit-rate bench's randomised sphere
 scenario (the same lesion, skip probability and whole tooth pitches lost by three guide joints during the
-alignment, so the FK direction is a few degrees off), run with ``act_on_estimates=False``: after the 10 mm
-initial insertion the needle is inserted ``steps`` times by ``step_mm`` (10 → 55 mm by default), and at each
-depth ``estimates`` estimates of the still needle are scored against the simulator's true needle (axis angle,
-3D tip distance). Nothing acts on the estimates, so the needle goes where the FK sends it whatever the
+alignment, injected as the hit-rate runs inject them, so the FK direction is a few degrees off), run with
+``act_on_estimates=False``: after the 10 mm initial insertion the needle is inserted ``steps`` times by
+``step_mm`` (10 → 55 mm by default; each step as an operator makes it: pause tracking, insert, resume), and at
+each depth ``estimates`` estimates of the still needle are scored against the simulator's true needle (axis
+angle, 3D tip distance; each row also carries the simulator's insertion joint, ``insertion_joint_mm``). Nothing acts on the estimates, so the needle goes where the FK sends it whatever the
 estimator says, and two settings of the estimator see the same needle — only the slices planned from their own
 estimates differ.
 
@@ -26,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from console.headless import guided_requests
+from console.sim_faults import FaultInjector
 from console.sim_suite import suite_for_scenario
 from console.worker import ProcedureWorker, State
 from console.worker import events as ev
@@ -57,10 +59,18 @@ def one_trial(seed: int, steps: int, step_mm: float, estimates: int, fusion: boo
         proc = BiopsyProcedure(cfg)
         w = ProcedureWorker(proc, synchronous=True)
         w.subscribe(lambda e: got.append(e) if isinstance(e, ev.NeedleEstimate) else None)
+        refused: list[str] = []
+        w.subscribe(lambda e: refused.append(f"{e.request}: {e.reason}") if isinstance(e, ev.RequestRefused)
+                    else None)
+        # The scenario's guide skips (whole tooth pitches lost during the alignment), as the hit-rate runs
+        # inject them: without them the FK direction would be all but exact.
+        w.subscribe(FaultInjector(suite, sc.faults))
         for r in guided_requests(sc):
             w.submit(r)
         if w.state is not State.TRACKING:
             raise RuntimeError(f"trial seed={seed}: the procedure did not start tracking (state {w.state.name})")
+        refused.clear()
+        j_ins = proc.robot_model.joints[-1]
         truth = suite.robot.truth()
         assert proc.T_patient_robot is not None  # registered: the procedure is tracking
         guide_fk = proc.robot_model.guide_pose(proc.robot_model.from_steps(truth.q_believed))
@@ -71,11 +81,17 @@ def one_trial(seed: int, steps: int, step_mm: float, estimates: int, fusion: boo
                 w.step()
             truth = suite.robot.truth()
             d_true, tip_true = np.asarray(truth.T_patient_guide[:3, 2]), np.asarray(truth.tip_patient_mm)
+            inserted = float(truth.q_real[-1]) * j_ins.step  # the real insertion joint (mm; the guide-to-skin gap included)
             for e in got[n0:]:
                 rows.append({"step": k, "axis_error_deg": _angle_deg(e.axis_patient, d_true),
-                             "tip_error_mm": float(np.linalg.norm(np.asarray(e.tip_patient) - tip_true))})
+                             "tip_error_mm": float(np.linalg.norm(np.asarray(e.tip_patient) - tip_true)),
+                             "insertion_joint_mm": inserted})
             if k < steps and w.state is State.TRACKING:
-                w.submit(rq.InsertStep(depth_mm=step_mm))
+                # An insertion step is an operator request of a paused procedure (refused while tracking).
+                for r in (rq.PauseTracking(), rq.InsertStep(depth_mm=step_mm), rq.StartTracking()):
+                    w.submit(r)
+                if refused:
+                    raise RuntimeError(f"trial seed={seed}: insertion step {k + 1} refused: {refused[-1]}")
         w.stop()
     finally:
         suite.stop()

@@ -18,5 +18,11 @@ def test_one_trial_scores_estimates_at_each_depth_against_the_simulators_needle(
     assert np.all(np.isfinite(tip)) and tip.max() < 10.0
     assert row["n_estimates"] == len(row["estimates"]) >= 2
     assert row["axis_error_deg_mean"] == float(ax.mean())
-    # The FK's direction against the simulator's: skips were injected, but it is still near the needle.
-    assert row["fk_axis_error_deg"] is not None and 0.0 <= row["fk_axis_error_deg"] < 5.0
+    # The needle really went in by the step (the request is made on a paused procedure; refused while
+    # tracking, it once left every "depth" at the initial 10 mm): the simulator's insertion joint moved by
+    # the step, less the few per cent skipping loses.
+    by_step = {r["step"]: r["insertion_joint_mm"] for r in row["estimates"]}
+    assert 4.0 <= by_step[1] - by_step[0] <= 5.0 + 1e-9
+    # The scenario's guide skips were injected (seed 0: 12 pitch steps, 6°): the FK direction is several
+    # degrees off the simulator's needle, as in the hit-rate runs (without them it was 0.5° off).
+    assert row["fk_axis_error_deg"] is not None and 3.0 <= row["fk_axis_error_deg"] < 9.0
