@@ -109,17 +109,22 @@ class TrackerConfig:
     """Uncertainty of the FK's needle direction; the cross-section axis is fused with it by inverse
     variance, so a short baseline (shallow needle) leans on the kinematics and a long one on the image."""
     cross_section_sigma_mm: float = 0.7
-    """Uncertainty of one cross-section centre (artifact lopsidedness, pixel quantisation)."""
+    """Uncertainty of one cross-section centre (artifact lopsidedness, pixel quantisation). Measured in the
+    thirteenth session at about 0.45 mm (raw cross-section axes against the simulator's needle, 5–70 mm
+    baselines, ``bench axis-insertion``); 0.45 in place of 0.7 did not change that bench's axis error beyond its
+    spread, so the more cautious value is kept (docs/benchmarks.md, "axis-insertion")."""
     axis_in_plane_fusion: bool = True
     """Blend the refined mask's in-plane direction with the cross-section axis projected into the slice, by
     inverse variance (``locate_needle(through_plane_sigma_deg=...)``), in place of the blend with the predicted
     needle. The mask's centre line alone tilts with a short, wide artifact (5–34° measured on 17–25 mm × 10 mm
     masks), the axis through two centres far apart does not; the fit's σ grows with the mask's width / length
     (``tracker_core.localization.locate.FIT_WIDTH_TILT``), so a blob leans on the cross-sections and a long thin
-    line on itself. On since the twelfth session (``bench axis-insertion``: needles of six hit-rate scenarios
-    inserted 10 → 55 mm, the estimates not acted on): the mean axis error of 198 estimates fell from 5.8° to
-    1.9° (p90 12.3° → 3.3°), better in each seed, where the FK's own direction was only 0.4° off: the error was
-    the mask's, and in the closed loop it re-referenced the FK wrong. Before the width term the blend alone was
+    line on itself. On since the twelfth session: on still needles (``bench tip-accuracy``) the axis error fell
+    from 1.85° / 0.95° to 0.72° / 0.78° mean, and over 100 + 100 hit-rate biopsies 99 % / 86 % hit with 2 false
+    successes, against 98 % / 83 % and 3 (docs/benchmarks.md). On needles inserted 10 → 60 mm after guide skips
+    (``bench axis-insertion``, the estimates not acted on) it is 3.1° against 3.4° mean, within that
+    diagnostic's spread: down to 30 mm neither setting beats the FK. (The 5.8° → 1.9° once quoted here came from
+    a bench that never inserted the needle nor injected the skips; withdrawn.) Before the width term the blend was
     measured off: on a still needle it cut the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean, but over
     100 + 100 hit-rate biopsies it hit no more lesions and gave 5 false successes against 2 (with both, the
     twelfth session's 100 + 100: 99 % / 86 %, 2 false; docs/benchmarks.md). Off: only the axis's out-of-plane
