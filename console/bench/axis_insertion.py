@@ -4,9 +4,10 @@ A paired diagnostic of the estimator, not a biopsy. Each trial is the hit-rate b
 scenario (the same lesion, skip probability and whole tooth pitches lost by three guide joints during the
 alignment, injected as the hit-rate runs inject them, so the FK direction is a few degrees off), run with
 ``act_on_estimates=False``: after the 10 mm initial insertion the needle is inserted ``steps`` times by
-``step_mm`` (10 → 55 mm by default; each step as an operator makes it: pause tracking, insert, resume), and at
-each depth ``estimates`` estimates of the still needle are scored against the simulator's true needle (axis
-angle, 3D tip distance; each row also carries the simulator's insertion joint, ``insertion_joint_mm``). Nothing acts on the estimates, so the needle goes where the FK sends it whatever the
+``step_mm`` (10 → 60 mm past the skin by default; each step as an operator makes it: pause tracking, insert,
+resume), and at each depth ``estimates`` estimates of the still needle are scored against the simulator's true
+needle (axis angle, 3D tip distance; each row also carries the simulator's insertion joint,
+``insertion_joint_mm``). Nothing acts on the estimates, so the needle goes where the FK sends it whatever the
 estimator says, and two settings of the estimator see the same needle — only the slices planned from their own
 estimates differ.
 
@@ -81,7 +82,8 @@ def one_trial(seed: int, steps: int, step_mm: float, estimates: int, fusion: boo
                 w.step()
             truth = suite.robot.truth()
             d_true, tip_true = np.asarray(truth.T_patient_guide[:3, 2]), np.asarray(truth.tip_patient_mm)
-            inserted = float(truth.q_real[-1]) * j_ins.step  # the real insertion joint (mm; the guide-to-skin gap included)
+            # The real insertion joint (mm; the guide-to-skin gap included).
+            inserted = float(truth.q_real[-1]) * j_ins.step
             for e in got[n0:]:
                 rows.append({"step": k, "axis_error_deg": _angle_deg(e.axis_patient, d_true),
                              "tip_error_mm": float(np.linalg.norm(np.asarray(e.tip_patient) - tip_true)),
