@@ -123,9 +123,6 @@ class ProcedureConfig:
     smoothing_window: int = 6
     """Estimates since the guide last moved that are averaged into the observation the correction acts on
     (the needle line does not change while only the insertion joint moves)."""
-    weight_window_by_depth: bool = True
-    """Average the window's needle lines by the inverse variance of each estimate's axis (its length in tissue,
-    ``axis_sigma_deg`` / ``centre_sigma_mm``) rather than equally: see ``BiopsyProcedure._smoothed``."""
     max_reorients_in_place: int = 5
     """A re-orientation the steppers did imperfectly is corrected by re-orienting again before inserting (no
     second retraction); this many in a row at the same depth, then ABORTED."""
@@ -635,7 +632,10 @@ class BiopsyProcedure:
         # The predicted miss far from the target is only as good as the axis: widen the tolerance by what the
         # axis uncertainty can explain at that distance.
         ahead = max(float((self.target_patient - tip_s) @ axis), 0.0)
-        sigma_one = self._axis_sigma_rad(float(np.linalg.norm(tip_s - entry)))
+        # Two cross-sections (or the refined mask) see the axis over a baseline of about the needle's length in
+        # tissue less the cut insets: the shorter it is, the worse the axis (σ ≈ √2·σ_centre / baseline).
+        baseline = max(float(np.linalg.norm(tip_s - entry)) - c.axis_baseline_inset_mm, 3.0)
+        sigma_one = max(np.radians(c.axis_sigma_deg), float(np.arctan(np.sqrt(2.0) * c.centre_sigma_mm / baseline)))
         # Estimates of a needle that has not moved share most of their error (the same geometry, artifact
         # and planes), so averaging them does not shrink it by √n.
         sigma = sigma_one
@@ -646,26 +646,9 @@ class BiopsyProcedure:
         if self.n_updates >= c.max_updates and ctx.state is State.TRACKING:
             self._end_safely(ctx, "tracker", f"target not reached after {self.n_updates} updates")
 
-    def _axis_sigma_rad(self, length_mm: float) -> float:
-        """1-σ direction error (rad) of one estimate of a needle ``length_mm`` long in tissue: two cross-sections
-        (or the refined mask) see the axis over a baseline of about that length less the cut insets, and the
-        shorter it is, the worse the axis (σ ≈ √2·σ_centre / baseline), never better than a deep needle's."""
-        c = self.config
-        baseline = max(float(length_mm) - c.axis_baseline_inset_mm, 3.0)
-        return max(float(np.radians(c.axis_sigma_deg)), float(np.arctan(np.sqrt(2.0) * c.centre_sigma_mm / baseline)))
-
     def _smoothed(self) -> tuple[FloatArray, FloatArray, FloatArray, float]:
         """The needle line averaged over the window (entry, unit axis), the tip on that line, and the latest
         confidence.
-
-        The window holds estimates of one needle line (the guide has not moved since the first), seen while the
-        needle went deeper, so the average weighs each by the inverse variance of its axis
-        (:meth:`_axis_sigma_rad` of its length): a plain mean let the estimates of the needle still shallow,
-        whose axis is mostly the FK's (the tracker fuses a short baseline with it), outvote the deep ones, and
-        the correction re-referenced a few steps of a guide joint's loss at a time (traced, hit-rate sphere
-        seed 51: by its first retraction, at 42 mm of insertion, 2 of the 8 yaw steps and none of the 8 pitch
-        steps the alignment lost had been re-referenced). The entry point is not made better by depth: it is
-        the plain mean.
 
         The tip depth is the median over the window of each estimate's depth advanced by the insertion
         commanded since it (skipping loses a fraction of a step per millimetre, far less than one estimate's
@@ -674,12 +657,7 @@ class BiopsyProcedure:
         E = np.array([w[0] for w in self._window])
         A = np.array([w[2] for w in self._window])
         A = A * np.sign(A @ A[-1])[:, None]
-        if self.config.weight_window_by_depth:
-            wts = np.array([self._axis_sigma_rad(float(np.linalg.norm(w[1] - w[0]))) ** -2.0 for w in self._window])
-        else:
-            wts = np.ones(len(self._window))
-        wts = wts / float(wts.sum())
-        axis = wts @ A
+        axis = A.mean(axis=0)
         axis /= float(np.linalg.norm(axis))
         entry = E.mean(axis=0)
         depths = [float((w[1] - entry) @ axis) + (self._inserted_mm - w[4]) for w in self._window]
