@@ -123,10 +123,10 @@ class TrackerConfig:
     from 1.85° / 0.95° to 0.72° / 0.78° mean, and over 100 + 100 hit-rate biopsies 99 % / 86 % hit with 2 false
     successes, against 98 % / 83 % and 3 (docs/benchmarks.md). On needles inserted 10 → 60 mm after guide skips
     (``bench axis-insertion``, the estimates not acted on) it is 3.1° against 3.4° mean, within that
-    diagnostic's spread: down to 30 mm neither setting beats the FK. (The 5.8° → 1.9° once quoted here came from
-    a bench that never inserted the needle nor injected the skips; withdrawn.) Before the width term the blend was
-    measured off: on a still needle it cut the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean, but over
-    100 + 100 hit-rate biopsies it hit no more lesions and gave 5 false successes against 2 (with both, the
+    diagnostic's spread: down to 30 mm neither does much better than the FK. (The 5.8° → 1.9° once quoted here
+    came from a bench that never inserted the needle nor injected the skips; withdrawn.) Before the width term the
+    blend was measured off: on a still needle it cut the axis error from 1.72° / 1.54° to 1.06° / 1.23° mean, but
+    over 100 + 100 hit-rate biopsies it hit no more lesions and gave 5 false successes against 2 (with both, the
     twelfth session's 100 + 100: 99 % / 86 %, 2 false; docs/benchmarks.md). Off: only the axis's out-of-plane
     slope is used (the mask sets the in-plane direction, blended with the prediction at
     ``prior_direction_sigma_deg``)."""
