@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("console.commands.bench", "benchmarks: bench NAME --report OUT.json"),
     "sim": ("console.commands.sim", "simulators: sim world | sim montage"),
     "train-segmenter": ("console.commands.train_segmenter", "regenerate data, train and ship the segmenter"),
+    "train-refiners": ("console.commands.train_refiners",
+                       "simulate slices, train and ship the learned tip and cross-section centre refiners"),
 }
 
 NOT_BUILT_EXIT = 3

@@ -6,7 +6,8 @@ pre-op flow, the initial 10 mm insertion, a manual insertion to the trial's dept
 ``act_on_estimates=False`` until ``updates`` estimates (default 3) have arrived; the last one is scored.
 A drawn lesion whose plan is refused is replaced by the next draw for the same depth (``refused_draws``
 in the trial's row). Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
-(``ProcedureConfig.axis_in_plane_fusion``; default: its default, on).
+(``ProcedureConfig.axis_in_plane_fusion``; default: its default, on), ``tip_refiner=none|PATH``
+(``ProcedureConfig.tip_refiner``; default: the shipped refiner with the shipped segmenter).
 """
 
 from __future__ import annotations
@@ -42,11 +43,12 @@ class _PlanRefusedError(RuntimeError):
 
 
 def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
-              axis_in_plane_fusion: bool = ProcedureConfig.axis_in_plane_fusion) -> dict[str, Any]:
+              axis_in_plane_fusion: bool = ProcedureConfig.axis_in_plane_fusion,
+              tip_refiner: str | None = None) -> dict[str, Any]:
     refusals: list[str] = []
     for draw in range(MAX_DRAWS):
         try:
-            row = _one_draw(seed, draw, depth_mm, updates, segmenter, axis_in_plane_fusion)
+            row = _one_draw(seed, draw, depth_mm, updates, segmenter, axis_in_plane_fusion, tip_refiner)
         except _PlanRefusedError as exc:
             refusals.append(str(exc))
             continue
@@ -56,7 +58,7 @@ def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
 
 
 def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: str | None,
-              axis_in_plane_fusion: bool) -> dict[str, Any]:
+              axis_in_plane_fusion: bool, tip_refiner: str | None = None) -> dict[str, Any]:
     rng = np.random.default_rng([seed, 11] if draw == 0 else [seed, 11, draw])
     sc = Scenario(seed=seed, lesion=LesionSpec(center_patient_mm=random_lesion_centre(rng)),
                   step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
@@ -67,7 +69,7 @@ def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: st
         cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
                               scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
                               robot_port=suite.robot.port, act_on_estimates=False, segmenter=segmenter,
-                              axis_in_plane_fusion=axis_in_plane_fusion)
+                              axis_in_plane_fusion=axis_in_plane_fusion, tip_refiner=tip_refiner)
         proc = BiopsyProcedure(cfg)
         w = ProcedureWorker(proc, synchronous=True)
         refused: list[str] = []
@@ -102,7 +104,7 @@ def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: st
         ax = np.asarray(e.axis_patient)
         row.update(tip_patient_mm=tip.tolist(), tip_error_mm=float(np.linalg.norm(tip - tip_true)),
                    axis_error_deg=float(np.degrees(np.arccos(np.clip(abs(ax @ d_true), -1, 1)))),
-                   confidence=e.confidence, processing_ms=e.processing_ms)
+                   confidence=e.confidence, processing_ms=e.processing_ms, tip_offset_source=e.tip_offset_source)
     return row
 
 
@@ -114,7 +116,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fusion = opts.get("axis_in_plane_fusion", "1" if ProcedureConfig.axis_in_plane_fusion else "0")
     if fusion not in ("0", "1"):
         raise ValueError(f"axis_in_plane_fusion must be 0 or 1, got {fusion!r}")
-    trials = [one_trial(args.seed * 1000 + i, float(d), updates, opts.get("segmenter"), fusion == "1")
+    trials = [one_trial(args.seed * 1000 + i, float(d), updates, opts.get("segmenter"), fusion == "1",
+                        opts.get("tip_refiner"))
               for i, d in enumerate(tqdm(depths, desc="tip-accuracy"))]
     errs = np.array([t["tip_error_mm"] for t in trials if "tip_error_mm" in t])
     angs = np.array([t["axis_error_deg"] for t in trials if "axis_error_deg" in t])
@@ -127,5 +130,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "n_trials": n, "n_trials_with_estimate": found,
         "paper_tip_error_mm": "1.179 ± 0.385",
         "axis_in_plane_fusion": fusion == "1",
+        "tip_offset_sources": sorted({str(t.get("tip_offset_source")) for t in trials if "tip_offset_source" in t}),
     }
     return {"trials": trials, "summary": summary}

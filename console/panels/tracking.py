@@ -97,7 +97,9 @@ class TrackingPanel:
                         ("confidence", f"{e.confidence:.2f}"), ("movement", esc(e.movement)),
                         ("processing", f"{e.processing_ms:.0f} ms"),
                         ("update period", "—" if e.update_period_s is None else f"{e.update_period_s:.2f} s"),
-                        ("tip LPS", "(" + ", ".join(f"{x:.1f}" for x in e.tip_patient) + ") mm")]
+                        ("tip LPS", "(" + ", ".join(f"{x:.1f}" for x in e.tip_patient) + ") mm"),
+                        ("tip from", "odometer (mask ran on)" if e.tip_source == "kinematics" else
+                         "image, learned offset" if e.tip_offset_source == "refiner" else "image, offset table")]
                 if s.correction is not None:
                     rows.append(("last correction", esc(s.correction.action)))
                 if s.ended is not None:

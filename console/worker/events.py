@@ -167,6 +167,8 @@ class NeedleEstimate(Event):
     update; 0 for a refined-only one): a full update's period is this plus one slice's acquisition."""
     tip_source: str = "image"
     """``"image"`` or ``"kinematics"`` (the mask ran beyond where the needle can be; see TrackerConfig)."""
+    tip_offset_source: str = "table"
+    """Where the artifact-to-tip offset came from: ``"table"`` or ``"refiner"`` (the learned tip refiner)."""
     plane_from_prior: bool = False
     """Seen in a plane planned from the kinematics alone, before any image axis since the guide last moved
     (tracker_core EstimateEvent.plane_from_prior): shown, but not steered on."""

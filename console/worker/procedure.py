@@ -72,6 +72,13 @@ class ProcedureConfig:
     """The robot's kinematic model (the same TOML the lab gives its controller)."""
     segmenter: str | None = None
     """Segmenter weights (None: the shipped model; ``"classical"``: the baseline)."""
+    tip_refiner: str | None = None
+    """The learned tip refiner's weights (docs/tracking.md, "Localisation", step 6). None: the shipped one, used
+    only with the segmenter it was trained for (the shipped one), else the offset table alone; ``"none"``: the
+    table alone; a path: that file, which must have been trained for the segmenter in use."""
+    centre_refiner: str | None = None
+    """The learned cross-section centre refiner's weights (docs/tracking.md, "Axis"); as ``tip_refiner``, with the
+    masks' centroids where it is not used."""
     closed_loop: bool = True
     """False: insert along the plan with kinematics only (the paper's first experiment)."""
     insert_step_mm: float = 5.0
@@ -189,11 +196,15 @@ class _Links:
 class BiopsyProcedure:
     """The procedure behind the worker (see the module docstring)."""
 
-    def __init__(self, config: ProcedureConfig, *, segmenter: Any = None) -> None:
+    def __init__(self, config: ProcedureConfig, *, segmenter: Any = None, tip_refiner: Any = None,
+                 centre_refiner: Any = None) -> None:
         self.config = config
         self.model_config: RobotModelConfig = load_robot_config(config.robot_config)
         self.robot_model = SerialNeedleRobot(self.model_config)
         self._segmenter = segmenter
+        self._refiners: dict[str, Any] = {"tip": tip_refiner, "centre": centre_refiner}
+        #: Why a refiner ("tip", "centre") is not used (absent when it is, or before tracking starts).
+        self.refiner_notes: dict[str, str] = {}
         self.links: _Links | None = None
         self.volume: Volume | None = None
         self._tissue_thr: float | None = None
@@ -435,8 +446,12 @@ class BiopsyProcedure:
     def _on_StartTracking(self, req: rq.StartTracking, ctx: WorkerContext) -> None:
         links = self._need_links()
         if self.tracker is None:
-            self.tracker = ThreeSliceTracker(self._load_segmenter(), self._tracker_config(),
-                                             prior=self._prior())
+            seg = self._load_segmenter()
+            self.tracker = ThreeSliceTracker(seg, self._tracker_config(), prior=self._prior(),
+                                             tip_refiner=self.refiner_for("tip", seg),
+                                             centre_refiner=self.refiner_for("centre", seg))
+            for note in self.refiner_notes.values():
+                ctx.publish(ev.Fault(source="tracker", reason=note, fatal=False))
             poses = self.tracker.planned_poses()
             links.scanner.configure_template(links.rt_template, poses)
             self._assigned = {g: [(p, g)] for g, p in poses.items()}
@@ -469,7 +484,8 @@ class BiopsyProcedure:
 
     def _on_Reset(self, req: rq.Reset, ctx: WorkerContext) -> None:
         self.close()
-        fresh = BiopsyProcedure(self.config, segmenter=self._segmenter)
+        fresh = BiopsyProcedure(self.config, segmenter=self._segmenter, tip_refiner=self._refiners["tip"],
+                                centre_refiner=self._refiners["centre"])
         keep = {"_robot_lock"}
         for k, v in vars(fresh).items():
             if k not in keep:
@@ -578,7 +594,8 @@ class BiopsyProcedure:
             movement=out.movement.kind if out.movement is not None else "first",
             tip_to_target_mm=float(np.linalg.norm(self.target_patient - tip)), processing_ms=proc_ms,
             update_period_s=period, refined_only=out.path == "refined_only", cycle_s=float(out.cycle_s),
-            tip_source=est.tip_source, plane_from_prior=out.plane_from_prior, interim=out.interim)
+            tip_source=est.tip_source, tip_offset_source=est.tip_offset_source, plane_from_prior=out.plane_from_prior,
+            interim=out.interim)
         self.last_estimate = event
         ctx.publish(event)
         if not c.act_on_estimates:
@@ -967,6 +984,34 @@ class BiopsyProcedure:
 
             self._segmenter = load_segmenter(self.config.segmenter)
         return self._segmenter
+
+    def refiner_for(self, kind: str, segmenter: Any) -> Any:
+        """The ``kind`` ("tip" or "centre") refiner for ``segmenter`` (see ``ProcedureConfig.tip_refiner``), or
+        None with the reason in :attr:`refiner_notes`. One the configuration names explicitly that cannot be used
+        is an error."""
+        from tracker_core.segmentation import SegmenterError, load_centre_refiner, load_tip_refiner
+
+        if kind not in ("tip", "centre"):
+            raise ValueError(f"refiner kind must be 'tip' or 'centre', got {kind!r}")
+        choice = self.config.tip_refiner if kind == "tip" else self.config.centre_refiner
+        without = "the offset table alone" if kind == "tip" else "the masks' centroids"
+        self.refiner_notes.pop(kind, None)
+        if choice == "none":
+            self.refiner_notes[kind] = f"{kind} refiner off (ProcedureConfig.{kind}_refiner = 'none'): {without}"
+            return None
+        if self._refiners[kind] is None:
+            self._refiners[kind] = (load_tip_refiner if kind == "tip" else load_centre_refiner)(choice)
+        ref = self._refiners[kind]
+        seg_sha = getattr(segmenter, "weights_sha256", None)
+        if seg_sha == ref.segmenter_sha256:
+            return ref
+        why = (f"the {kind} refiner {ref.name} was trained for the segmenter with SHA-256 "
+               f"{ref.segmenter_sha256[:12]}…, not for {getattr(segmenter, 'name', type(segmenter).__name__)}"
+               + (f" ({seg_sha[:12]}…)" if seg_sha else ""))
+        if choice is not None:
+            raise SegmenterError(why)
+        self.refiner_notes[kind] = f"{why}: {without}"
+        return None
 
     def _apply_geometry(self) -> None:
         """Point the slice groups at what the tracker wants next. When only the refined slice is needed,

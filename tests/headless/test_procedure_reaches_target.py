@@ -32,6 +32,9 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     # Every estimate whose tip the tracker put at the odometer's depth is counted.
     kinematic = [r for r in records if r["event"] == "NeedleEstimate" and r["tip_source"] == "kinematics"]
     assert rep["n_kinematic_tips"] == len(kinematic)
+    # With the shipped segmenter the tracker places the tips with the learned tip refiner.
+    sources = {r["tip_offset_source"] for r in records if r["event"] == "NeedleEstimate"}
+    assert "refiner" in sources and sources <= {"refiner", "table"}
     # No steering on an estimate seen in a plane planned from the kinematics alone (after a guide move, before the
     # cross-sections' axis): the correction after each of the first max_prior_plane_holds in a row is a hold.
     # Nor on another interim estimate (a full update under way, its cross-sections still to come): the first

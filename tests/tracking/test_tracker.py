@@ -958,3 +958,113 @@ def test_the_cross_section_axis_straightens_a_lopsided_refined_mask() -> None:
         errs[fusion] = float(np.mean([_axis_error_deg(e, world) for e in full]))
     assert errs[False] > 0.7  # the lobe does tilt the mask's line (measured 0.98° and 0.44°)
     assert errs[True] < 0.6 * errs[False]
+
+
+class ProbabilityThresholdSegmenter(ThresholdSegmenter):
+    """ThresholdSegmenter that also returns a probability map (dark = 1), as tracker_core.segmentation's
+    ``segment_with_probability`` does."""
+
+    def segment_with_probability(self, image: np.ndarray, kind: str,
+                                 window: tuple[int, int, int, int] | None = None
+                                 ) -> tuple[list[Detection], np.ndarray]:
+        return self.segment(image, kind), (np.asarray(image) < self.threshold).astype(np.float32)
+
+
+class RecordingRefiner:
+    """A tip refiner that answers a fixed offset (or fails) and records what it was given."""
+
+    def __init__(self, offset: float | None) -> None:
+        self.offset = offset
+        self.calls: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def offset_mm(self, image: np.ndarray, probability: np.ndarray, T_patient_pixel: np.ndarray,
+                  artifact_tip_patient: np.ndarray, axis_patient: np.ndarray, b0_patient: np.ndarray) -> float:
+        self.calls.append((np.asarray(probability), np.asarray(artifact_tip_patient), np.asarray(axis_patient)))
+        if self.offset is None:
+            raise ValueError("cannot read this slice")
+        return self.offset
+
+
+def _first_estimate(refiner: RecordingRefiner | None) -> tuple[EstimateEvent, ThreeSliceTracker]:
+    world = World([40.0, 10.0, -5.0], [-1.0, 0.3, 0.4], 45.0, seed=7)
+    trk = ThreeSliceTracker(ProbabilityThresholdSegmenter(), tip_offset=ZERO, prior=_fk_prior(world, 2.0, 2.0),
+                            tip_refiner=refiner)
+    return _track_to_estimate(trk, world), trk
+
+
+def test_a_tip_refiner_moves_the_tip_along_the_axis_by_its_offset_in_place_of_the_tables() -> None:
+    base, _ = _first_estimate(None)
+    ref = RecordingRefiner(-1.25)
+    got, trk = _first_estimate(ref)
+    b, g = base.estimate, got.estimate
+    assert b.tip_offset_source == "table" and g.tip_offset_source == "refiner"
+    assert g.tip_offset_mm == -1.25
+    # the table here is zero: the refined tip is the same estimate's tip moved 1.25 mm back along its axis
+    assert np.allclose(g.tip_patient, b.tip_patient - 1.25 * b.axis_patient, atol=1e-9)
+    assert np.allclose(g.entry_patient, b.entry_patient) and np.allclose(g.axis_patient, b.axis_patient)
+    prob, art_tip, axis = ref.calls[-1]
+    assert np.allclose(art_tip, b.artifact_tip_patient) and np.allclose(axis, b.axis_patient)
+    assert prob.shape == (192, 192) and prob.max() == 1.0  # the segmenter's map of that very slice
+    assert trk.tip_refiner_failures == 0
+
+
+def test_a_tip_refiner_that_cannot_read_the_slice_leaves_the_tables_tip_and_is_counted() -> None:
+    base, _ = _first_estimate(None)
+    got, trk = _first_estimate(RecordingRefiner(None))
+    assert got.estimate.tip_offset_source == "table"
+    assert np.allclose(got.estimate.tip_patient, base.estimate.tip_patient)
+    assert trk.tip_refiner_failures >= 1 and "cannot read" in trk.tip_refiner_last_error
+
+
+def test_a_tip_refiner_needs_a_segmenter_that_gives_its_probability_map() -> None:
+    with pytest.raises(TrackerError, match="segment_with_probability"):
+        ThreeSliceTracker(ThresholdSegmenter(), tip_refiner=RecordingRefiner(0.0))
+
+
+class ShiftingCentreRefiner:
+    """A centre refiner that moves every centroid by a fixed in-plane vector (or fails) and records its inputs."""
+
+    def __init__(self, shift_mm: float | None) -> None:
+        self.shift_mm = shift_mm
+        self.calls: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def centre_patient(self, image: np.ndarray, probability: np.ndarray, T_patient_pixel: np.ndarray,
+                       centroid_patient: np.ndarray, axis_patient: np.ndarray, b0_patient: np.ndarray) -> np.ndarray:
+        self.calls.append((np.asarray(centroid_patient), np.asarray(T_patient_pixel)))
+        if self.shift_mm is None:
+            raise ValueError("cannot read this cross-section")
+        col = T_patient_pixel[:3, 0] / np.linalg.norm(T_patient_pixel[:3, 0])
+        out: np.ndarray = np.asarray(centroid_patient) + self.shift_mm * col
+        return out
+
+
+def _first_axis(centre: ShiftingCentreRefiner | None) -> tuple[AxisEvent, ThreeSliceTracker]:
+    world = World([40.0, 10.0, -5.0], [-1.0, 0.3, 0.4], 45.0, seed=7)
+    trk = ThreeSliceTracker(ProbabilityThresholdSegmenter(), tip_offset=ZERO, prior=_fk_prior(world, 2.0, 2.0),
+                            centre_refiner=centre)
+    for _ in range(6):
+        _, ev = _step(trk, world)
+        if isinstance(ev, AxisEvent):
+            return ev, trk
+    raise AssertionError("no axis")
+
+
+def test_a_centre_refiner_replaces_both_cross_section_centroids() -> None:
+    _, base = _first_axis(None)
+    ref = ShiftingCentreRefiner(0.8)
+    _, trk = _first_axis(ref)
+    assert len(ref.calls) == 2  # entry and tip cross-sections
+    for (centroid, T), purpose in zip(ref.calls, ("entry", "tip"), strict=True):
+        col = T[:3, 0] / np.linalg.norm(T[:3, 0])
+        c_base = base._cross[purpose].centre_patient
+        assert np.allclose(centroid, c_base)  # the refiner is given the mask's centroid
+        assert np.allclose(trk._cross[purpose].centre_patient, c_base + 0.8 * col)  # and its answer is used
+    assert trk.centre_refiner_failures == 0
+
+
+def test_a_centre_refiner_that_fails_leaves_the_centroids_and_is_counted() -> None:
+    _, base = _first_axis(None)
+    _, trk = _first_axis(ShiftingCentreRefiner(None))
+    for purpose in ("entry", "tip"):
+        assert np.allclose(trk._cross[purpose].centre_patient, base._cross[purpose].centre_patient)
+    assert trk.centre_refiner_failures == 2 and "cannot read" in trk.centre_refiner_last_error

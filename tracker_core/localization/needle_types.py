@@ -130,6 +130,10 @@ class NeedleEstimate:
     """``"image"``: the tip is the mask's end; ``"kinematics"``: the mask ran on beyond where the needle can
     be (a dark structure in line with the tip, e.g. the lesion it is entering), so the tip is the last
     image tip advanced by the robot's insertion since (see ``TrackerConfig.tip_overshoot_mm``)."""
+    tip_offset_source: str = "table"
+    """Where ``tip_offset_mm`` came from: ``"table"`` (the offset table, per angle to B0 and readout) or
+    ``"refiner"`` (the learned tip refiner, read from the slice around the artifact's end; the tracker's
+    ``tip_refiner``)."""
 
     @property
     def length_mm(self) -> float:

@@ -10,6 +10,7 @@ The dataset generator (:mod:`tracker_core.segmentation.dataset`) needs :mod:`tra
 imported on demand, not here.
 """
 
+from .centre_refiner import DEFAULT_CENTRE_REFINER, CentreRefiner, load_centre_refiner, save_centre_refiner
 from .classical import ClassicalParams, ClassicalSegmenter
 from .detections import Detection, instances_from_probability
 from .errors import SegmenterError, check_kind
@@ -35,12 +36,16 @@ from .segmenter import (
     load_weights,
     save_weights,
 )
+from .tip_refiner import DEFAULT_TIP_REFINER, TipRefiner, load_tip_refiner, save_tip_refiner
 
 __all__ = [
     "CATEGORY_ID",
+    "DEFAULT_CENTRE_REFINER",
+    "DEFAULT_TIP_REFINER",
     "DEFAULT_WEIGHTS",
     "KINDS",
     "KIND_CHANNEL",
+    "CentreRefiner",
     "ClassicalParams",
     "ClassicalSegmenter",
     "Detection",
@@ -53,6 +58,7 @@ __all__ = [
     "RoiError",
     "Segmenter",
     "SegmenterError",
+    "TipRefiner",
     "UNetConfig",
     "check_kind",
     "coco_detections",
@@ -61,10 +67,14 @@ __all__ = [
     "count_parameters",
     "evaluate_segmenter",
     "instances_from_probability",
+    "load_centre_refiner",
     "load_needle_segmenter",
     "load_segmenter",
+    "load_tip_refiner",
     "load_weights",
     "normalize_image",
+    "save_centre_refiner",
+    "save_tip_refiner",
     "save_weights",
     "yolo_map",
 ]

@@ -27,7 +27,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .classical import ClassicalSegmenter
 from .detections import Detection, instances_from_probability
-from .errors import SegmenterError, check_kind
+from .errors import SegmenterError, check_kind, file_sha256
 from .model import KIND_CHANNEL, KINDS, NeedleUNet, UNetConfig
 from .normalize import normalize_image
 from .roi import RegionOfInterest
@@ -100,6 +100,9 @@ class NeedleSegmenter:
         self.min_area_px = int(min_area_px)
         self.group_px = int(group_px)
         self.meta = dict(meta or {})
+        #: SHA-256 of the weight file it was loaded from (None if built in memory): a tip refiner is trained
+        #: for one segmenter and used only with it.
+        self.weights_sha256: str | None = None
         # A fused copy: the caller's model (e.g. the one being trained) is left as it is.
         self._net = _fuse(copy.deepcopy(model)).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
@@ -150,11 +153,17 @@ class NeedleSegmenter:
         """Needle detections in ``image`` for ``kind``, best first (see module doc); with ``window`` only
         inside it (see :meth:`probability`: the caller's region of interest, e.g. where the kinematics put
         the needle, at a fraction of the cost of the whole slice)."""
+        return self.segment_with_probability(image, kind, roi, threshold, window)[0]
+
+    def segment_with_probability(self, image: object, kind: str, roi: RegionOfInterest | None = None,
+                                 threshold: float | None = None, window: Window | None = None
+                                 ) -> tuple[list[Detection], NDArray[np.float32]]:
+        """:meth:`segment` and the probability map it came from (one pass through the network)."""
         prob = self.probability(image, kind, window)
         thr = self.kind_thresholds.get(kind, self.threshold) if threshold is None else threshold
         dets = instances_from_probability(prob, kind, thr, self.kind_min_area_px.get(kind, self.min_area_px),
                                           self.group_px)
-        return roi.filter(dets) if roi is not None else dets
+        return (roi.filter(dets) if roi is not None else dets), prob
 
 
 # ---------------------------------------------------------------------------------------------- weight files
@@ -251,8 +260,10 @@ def load_needle_segmenter(path: str | Path | None = None, num_threads: int | Non
                              f"got {min_area!r}, {group!r}")
     thr = blob["threshold"]
     assert isinstance(thr, float)  # checked in load_weights
-    return NeedleSegmenter(model, threshold=thr, min_area_px=min_area, group_px=group,
-                           name=f"needle-unet ({p.name})", meta=meta if isinstance(meta, dict) else None,
-                           kind_thresholds=blob.get("kind_thresholds") or None,  # type: ignore[arg-type]
-                           kind_min_area_px=blob.get("kind_min_area_px") or None)  # type: ignore[arg-type]
+    seg = NeedleSegmenter(model, threshold=thr, min_area_px=min_area, group_px=group,
+                          name=f"needle-unet ({p.name})", meta=meta if isinstance(meta, dict) else None,
+                          kind_thresholds=blob.get("kind_thresholds") or None,  # type: ignore[arg-type]
+                          kind_min_area_px=blob.get("kind_min_area_px") or None)  # type: ignore[arg-type]
+    seg.weights_sha256 = file_sha256(p)
+    return seg
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -61,6 +61,25 @@ class SegmenterLike(Protocol):
     """``tracker_core.segmentation.load_segmenter()`` or any object with the same ``segment``."""
 
     def segment(self, image: NDArray[np.generic], kind: str) -> Sequence[DetectionLike]: ...
+
+
+class CentreRefinerLike(Protocol):
+    """``tracker_core.segmentation.load_centre_refiner()`` or any object with the same ``centre_patient``: where
+    the needle crosses a cross-section (patient mm), read from the slice and the segmenter's probability map of
+    it around the gated mask's centroid."""
+
+    def centre_patient(self, image: NDArray[np.generic], probability: NDArray[np.floating],
+                       T_patient_pixel: FloatArray, centroid_patient: FloatArray, axis_patient: FloatArray,
+                       b0_patient: FloatArray) -> NDArray[np.float64]: ...
+
+
+class TipRefinerLike(Protocol):
+    """``tracker_core.segmentation.load_tip_refiner()`` or any object with the same ``offset_mm``: the physical
+    tip along the axis from the artifact's tip end (mm), read from the refined slice and the segmenter's
+    probability map of it."""
+
+    def offset_mm(self, image: NDArray[np.generic], probability: NDArray[np.floating], T_patient_pixel: FloatArray,
+                  artifact_tip_patient: FloatArray, axis_patient: FloatArray, b0_patient: FloatArray) -> float: ...
 
 
 @dataclass(frozen=True)
@@ -290,10 +309,22 @@ class ThreeSliceTracker:
     """Pure three-slice tracker; see the module docstring for the protocol."""
 
     def __init__(self, segmenter: SegmenterLike, config: TrackerConfig | None = None, *,
-                 tip_offset: TipOffsetTable | None = None, prior: NeedlePrior | None = None) -> None:
+                 tip_offset: TipOffsetTable | None = None, prior: NeedlePrior | None = None,
+                 tip_refiner: TipRefinerLike | None = None, centre_refiner: CentreRefinerLike | None = None) -> None:
         if not callable(getattr(segmenter, "segment", None)):
             raise TrackerError("segmenter must have a segment(image, kind) method")
+        if ((tip_refiner is not None or centre_refiner is not None)
+                and not callable(getattr(segmenter, "segment_with_probability", None))):
+            raise TrackerError("a refiner needs the segmenter's probability map: the segmenter must have "
+                               "segment_with_probability(image, kind, window=...) (tracker_core.segmentation's does)")
         self.segmenter = segmenter
+        self.tip_refiner = tip_refiner
+        self.centre_refiner = centre_refiner
+        #: Refinements that failed (the table's offset / the centroid was kept), with the reason of the last one.
+        self.tip_refiner_failures = 0
+        self.tip_refiner_last_error = ""
+        self.centre_refiner_failures = 0
+        self.centre_refiner_last_error = ""
         self.config = config or TrackerConfig()
         try:
             takes_window = "window" in inspect.signature(segmenter.segment).parameters
@@ -544,7 +575,7 @@ class ThreeSliceTracker:
                           t: float) -> TrackerEvent | None:
         self._done(purpose, t=t)
         needle = self.predicted_needle()
-        dets = self._segment(img, T, needle, "axial")
+        dets, prob = self._segment_with_probability(img, T, needle, "axial", self.centre_refiner is not None)
         hit = gate_cross_section(dets, T, needle, self.config.roi_margin_mm)
         if hit is None:
             why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
@@ -553,6 +584,8 @@ class ThreeSliceTracker:
             self._retry(purpose)
             return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         det, centre = hit
+        if self.centre_refiner is not None and prob is not None:
+            centre = self._refine_centre(centre, img, prob, T, needle)
         n, _ = _plane_of(T)
         self._cross[purpose] = CrossSectionObservation(purpose, centre, n, int(np.count_nonzero(det.mask)),
                                                        float(det.score), t)
@@ -578,12 +611,23 @@ class ThreeSliceTracker:
     def _segment(self, img: NDArray[np.generic], T: FloatArray, needle: NeedleLine, kind: str
                  ) -> Sequence[DetectionLike]:
         """The segmenter's detections of ``kind``, from the ROI's window of the slice where it takes one."""
-        if not self._windowed or img.ndim != 2:
-            return self.segmenter.segment(img, kind)
-        win = roi_window(T, (int(img.shape[0]), int(img.shape[1])), needle, kind, self.config.roi_margin_mm)
+        return self._segment_with_probability(img, T, needle, kind, False)[0]
+
+    def _segment_with_probability(self, img: NDArray[np.generic], T: FloatArray, needle: NeedleLine, kind: str,
+                                  want_probability: bool
+                                  ) -> tuple[Sequence[DetectionLike], NDArray[np.floating] | None]:
+        """:meth:`_segment`, and the probability map too when asked (the segmenter has it: checked at init)."""
+        win = None
+        if self._windowed and img.ndim == 2:
+            win = roi_window(T, (int(img.shape[0]), int(img.shape[1])), needle, kind, self.config.roi_margin_mm)
+        if want_probability:
+            seg: Any = self.segmenter
+            dets, prob = (seg.segment_with_probability(img, kind) if win is None
+                          else seg.segment_with_probability(img, kind, window=win))
+            return dets, prob
         if win is None:
-            return self.segmenter.segment(img, kind)
-        return self.segmenter.segment(img, kind, window=win)  # type: ignore[call-arg]  # (checked at init)
+            return self.segmenter.segment(img, kind), None
+        return self.segmenter.segment(img, kind, window=win), None  # type: ignore[call-arg]  # (checked at init)
 
     def _axis_sigmas_rad(self, ax: AxisEstimate) -> tuple[float, float | None]:
         """σ of a cross-section axis's direction from the image, √2·σ_centre / baseline, and the prior's σ it
@@ -622,7 +666,7 @@ class ThreeSliceTracker:
 
     def _locate(self, img: NDArray[np.generic], T: FloatArray) -> tuple[NeedleEstimate | None, str]:
         needle = self.predicted_needle()
-        dets = self._segment(img, T, needle, "refined")
+        dets, prob = self._segment_with_probability(img, T, needle, "refined", self.tip_refiner is not None)
         det = gate_refined(dets, T, needle, self.config.roi_margin_mm, self.config.roi_min_inside_fraction)
         if det is None:
             why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
@@ -646,7 +690,44 @@ class ThreeSliceTracker:
                                 fit_width_tilt=self.config.fit_width_tilt)
         except LocalizationError as err:
             return None, f"refined slice: {err}"
+        if self.tip_refiner is not None and prob is not None:
+            est = self._refine_tip(est, img, prob, T)
         return est, ""
+
+    def _refine_centre(self, centroid: FloatArray, img: NDArray[np.generic], prob: NDArray[np.floating],
+                       T: FloatArray, needle: NeedleLine) -> FloatArray:
+        """The centre refiner's crossing in place of the mask's centroid (docs/tracking.md, "Axis"); the centroid,
+        and the failure counted, if the refiner cannot read this slice or puts the crossing off the slice."""
+        assert self.centre_refiner is not None
+        try:
+            c = np.asarray(self.centre_refiner.centre_patient(img, prob, T, centroid, needle.direction_patient,
+                                                              self._b0), dtype=np.float64).reshape(3)
+            n, _ = _plane_of(T)
+            if not np.all(np.isfinite(c)) or abs(float((c - centroid) @ n)) > 1e-3:
+                raise ValueError(f"crossing {c.tolist()} is not finite or not in the slice's plane")
+        except (ValueError, RuntimeError) as err:
+            self.centre_refiner_failures += 1
+            self.centre_refiner_last_error = str(err)
+            return centroid
+        return c
+
+    def _refine_tip(self, est: NeedleEstimate, img: NDArray[np.generic], prob: NDArray[np.floating],
+                    T: FloatArray) -> NeedleEstimate:
+        """The estimate with the tip refiner's offset along the axis in place of the table's (docs/tracking.md,
+        "Localisation", step 6); unchanged, and the failure counted, if the refiner cannot read this slice."""
+        assert self.tip_refiner is not None
+        try:
+            off = float(self.tip_refiner.offset_mm(img, prob, T, est.artifact_tip_patient, est.axis_patient,
+                                                   self._b0))
+            if not np.isfinite(off):
+                raise ValueError(f"offset {off} is not finite")
+        except (ValueError, RuntimeError) as err:
+            self.tip_refiner_failures += 1
+            self.tip_refiner_last_error = str(err)
+            return est
+        axis = np.asarray(est.axis_patient, dtype=np.float64)
+        tip = np.asarray(est.tip_patient, dtype=np.float64) + (off - float(est.tip_offset_mm)) * axis
+        return replace(est, tip_patient=tip, tip_offset_mm=off, tip_offset_source="refiner")
 
     def _limit_tip(self, est: NeedleEstimate) -> tuple[NeedleEstimate, TipVerdict]:
         """The estimate, with its tip put at the predicted depth if the mask's tip is implausibly far from it
