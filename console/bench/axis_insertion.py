@@ -13,7 +13,8 @@ estimates differ.
 
 Options (KEY=VALUE): ``trials=6`` (``--quick``: 2), ``seeds=a,b,...`` (the hit-rate bench's sphere seeds;
 default ``--seed``·1000 + 0 … trials−1), ``steps=10``, ``step_mm=5``, ``estimates=3``,
-``axis_in_plane_fusion=0|1`` and ``fit_width_tilt=K`` (default: ProcedureConfig's), ``segmenter=PATH``.
+``axis_in_plane_fusion=0|1``, ``fit_width_tilt=K`` and ``centre_sigma_mm=S`` (default: ProcedureConfig's),
+``segmenter=PATH``.
 Summary: ``axis_error_deg_mean`` / ``_median`` / ``_p90`` over all estimates, ``tip_error_mm_mean``, the same
 per depth step (``axis_error_deg_by_step``), and the FK's own direction error at the start (``fk_axis_error_deg``).
 """
@@ -46,7 +47,7 @@ def _angle_deg(a: Any, b: Any) -> float:
 
 
 def one_trial(seed: int, steps: int, step_mm: float, estimates: int, fusion: bool, width_tilt: float,
-              segmenter: str | None) -> dict[str, Any]:
+              segmenter: str | None, centre_sigma_mm: float = ProcedureConfig.centre_sigma_mm) -> dict[str, Any]:
     sc = randomised_scenario(seed, lesion_kind="sphere", closed_loop=True)
     suite = suite_for_scenario(sc).start()
     got: list[ev.NeedleEstimate] = []
@@ -56,7 +57,7 @@ def one_trial(seed: int, steps: int, step_mm: float, estimates: int, fusion: boo
         cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
                               scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
                               robot_port=suite.robot.port, act_on_estimates=False, segmenter=segmenter,
-                              axis_in_plane_fusion=fusion, fit_width_tilt=width_tilt)
+                              axis_in_plane_fusion=fusion, fit_width_tilt=width_tilt, centre_sigma_mm=centre_sigma_mm)
         proc = BiopsyProcedure(cfg)
         w = ProcedureWorker(proc, synchronous=True)
         w.subscribe(lambda e: got.append(e) if isinstance(e, ev.NeedleEstimate) else None)
@@ -114,7 +115,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if fusion_opt not in ("0", "1"):
         raise ValueError(f"axis_in_plane_fusion must be 0 or 1, got {fusion_opt!r}")
     width_tilt = float(opts.get("fit_width_tilt", ProcedureConfig.fit_width_tilt))
-    trials = [one_trial(s, steps, step_mm, per, fusion_opt == "1", width_tilt, opts.get("segmenter"))
+    centre_sigma = float(opts.get("centre_sigma_mm", ProcedureConfig.centre_sigma_mm))
+    trials = [one_trial(s, steps, step_mm, per, fusion_opt == "1", width_tilt, opts.get("segmenter"), centre_sigma)
               for s in tqdm(seeds, desc="axis-insertion")]
     est = [r for t in trials for r in t["estimates"]]
     ax = np.array([r["axis_error_deg"] for r in est])
@@ -129,7 +131,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "axis_error_deg_by_step": by_step,
         "fk_axis_error_deg_mean": float(np.mean(fk)) if fk else None,
         "n_trials": len(trials), "n_estimates": len(est), "seeds": seeds,
-        "axis_in_plane_fusion": fusion_opt == "1", "fit_width_tilt": width_tilt,
+        "axis_in_plane_fusion": fusion_opt == "1", "fit_width_tilt": width_tilt, "centre_sigma_mm": centre_sigma,
         "insertion_mm": [10.0 + step_mm * k for k in range(steps + 1)],
     }
     return {"trials": trials, "summary": summary}

@@ -9,7 +9,8 @@ tip outside is a false success (counted apart: the worst outcome), and a procedu
 A drawn lesion whose plan is refused (the target needs more of the insertion's travel than the plan may use,
 ``ProcedureConfig.insertion_reserve_mm``: nothing moves) is not a biopsy: it is recorded in
 ``refused_at_planning`` and the next seed is drawn, until ``trials`` biopsies ran (at most ``3 × trials`` draws).
-Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``.
+Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``, ``centre_sigma_mm=S``
+(``ProcedureConfig.centre_sigma_mm``; default its default).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from console.worker.procedure import ProcedureConfig
+
 from .procedure_runs import extra_options, randomised_scenario, run_trial
 
 
@@ -26,9 +29,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     opts = extra_options(args)
     n = int(opts.get("trials", 3 if args.quick else 50))
     kinds = opts.get("kinds", "box,sphere").split(",")
+    overrides = {"centre_sigma_mm": float(opts["centre_sigma_mm"])} if "centre_sigma_mm" in opts else None
     trials: list[dict[str, Any]] = []
     refusals: list[dict[str, Any]] = []
-    summary: dict[str, Any] = {}
+    summary: dict[str, Any] = {"centre_sigma_mm": float(opts.get("centre_sigma_mm", ProcedureConfig.centre_sigma_mm))}
     for kind in kinds:
         hits = {True: 0, False: 0}
         false_claims = {True: 0, False: 0}
@@ -42,7 +46,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             pair: list[tuple[bool, dict[str, Any]]] = []
             for closed in (False, True):
                 sc = randomised_scenario(seed, lesion_kind=kind, closed_loop=closed)
-                rep = run_trial(sc).report
+                rep = run_trial(sc, procedure_overrides=overrides).report
                 if rep.get("refused_at_planning"):
                     refused.append({"lesion": kind, "seed": seed, "closed_loop": closed,
                                     "target_patient_mm": list(sc.target), "outcome": rep["outcome"]})

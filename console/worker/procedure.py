@@ -122,7 +122,9 @@ class ProcedureConfig:
     """1-σ error of one needle-axis estimate of a deep needle (docs/benchmarks.md, tracking core)."""
     centre_sigma_mm: float = 0.7
     """1-σ error of one cross-section centre; with ``axis_baseline_inset_mm`` it sets the axis error of a
-    shallow needle, and so how far the predicted miss can be trusted."""
+    shallow needle, and so how far the predicted miss can be trusted. Also the tracker's
+    ``TrackerConfig.cross_section_sigma_mm`` (how much the cross-section axis counts against the FK's) when
+    ``tracker`` is not given."""
     axis_baseline_inset_mm: float = 11.0
     min_visible_mm: float = 8.0
     """After a retraction, the needle is re-inserted to at least this depth past the skin so that it stays
@@ -976,7 +978,8 @@ class BiopsyProcedure:
         return TrackerConfig(planner=PlannerConfig(cross_section_mode=self.config.cross_section_mode),  # type: ignore[arg-type]
                              prior_direction_sigma_deg=self.config.fk_direction_sigma_deg,
                              axis_in_plane_fusion=self.config.axis_in_plane_fusion,
-                             fit_width_tilt=self.config.fit_width_tilt)
+                             fit_width_tilt=self.config.fit_width_tilt,
+                             cross_section_sigma_mm=self.config.centre_sigma_mm)
 
     def _load_segmenter(self) -> Any:
         if self._segmenter is None:

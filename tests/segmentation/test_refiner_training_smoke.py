@@ -9,7 +9,7 @@ import numpy as np
 
 from console.cli import main
 from tracker_core.segmentation import DEFAULT_WEIGHTS, load_centre_refiner, load_tip_refiner
-from tracker_core.segmentation.errors import file_sha256
+from tracker_core.segmentation.weight_files import file_sha256
 
 
 def test_a_tiny_training_run_writes_both_refiners_and_their_cards(tmp_path: Path) -> None:

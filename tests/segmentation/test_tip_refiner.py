@@ -11,7 +11,6 @@ import torch
 
 from tracker_core.geometry import SlicePose, invert_affine
 from tracker_core.segmentation import SegmenterError, TipRefiner, load_tip_refiner, save_tip_refiner
-from tracker_core.segmentation.errors import file_sha256
 from tracker_core.segmentation.tip_refiner import (
     DEFAULT_TIP_REFINER,
     PATCH_ACROSS_MM,
@@ -20,6 +19,7 @@ from tracker_core.segmentation.tip_refiner import (
     tip_patch,
     tip_scalars,
 )
+from tracker_core.segmentation.weight_files import file_sha256
 
 B0 = np.array([0.0, 0.0, -1.0])
 

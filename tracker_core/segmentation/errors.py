@@ -1,9 +1,6 @@
-"""The segmentation package's error, the kind check shared by all segmenters, and weight files' digests."""
+"""The segmentation package's error and the kind check shared by all segmenters."""
 
 from __future__ import annotations
-
-import hashlib
-from pathlib import Path
 
 from .model import KIND_CHANNEL, KINDS
 
@@ -18,11 +15,3 @@ def check_kind(kind: str) -> str:
         raise SegmenterError(f"kind must be one of {list(KINDS)}, got {kind!r}")
     return kind
 
-
-def file_sha256(path: str | Path) -> str:
-    """SHA-256 of a file's bytes (hex): which weight file a segmenter came from."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()

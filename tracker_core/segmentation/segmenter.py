@@ -14,8 +14,6 @@ the file and what is wrong.
 from __future__ import annotations
 
 import copy
-import pickle
-import zipfile
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -27,10 +25,11 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .classical import ClassicalSegmenter
 from .detections import Detection, instances_from_probability
-from .errors import SegmenterError, check_kind, file_sha256
+from .errors import SegmenterError, check_kind
 from .model import KIND_CHANNEL, KINDS, NeedleUNet, UNetConfig
 from .normalize import normalize_image
 from .roi import RegionOfInterest
+from .weight_files import file_sha256, torch_load
 
 WEIGHTS_FORMAT = "needle-console/needle-unet"
 WEIGHTS_FORMAT_VERSION = 1
@@ -187,13 +186,7 @@ def save_weights(path: str | Path, model: NeedleUNet, threshold: float = 0.5, mi
 def load_weights(path: str | Path) -> tuple[NeedleUNet, dict[str, object]]:
     """Read and validate a weight file; returns the model (eval mode) and the file's other fields."""
     p = Path(path)
-    if not p.is_file():
-        raise SegmenterError(f"{p}: weight file not found")
-    try:
-        blob = torch.load(p, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise SegmenterError(f"{p}: not a readable torch weight file (corrupted or truncated?): {first}") from exc
+    blob = torch_load(p)
     if not isinstance(blob, dict):
         raise SegmenterError(f"{p}: expected a dictionary with 'format' and 'state_dict', got {type(blob).__name__}")
     fmt = blob.get("format")

@@ -18,8 +18,6 @@ only with it. Weight files are ``torch.save`` dictionaries loaded with ``weights
 
 from __future__ import annotations
 
-import pickle
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +31,7 @@ from tracker_core.localization.tip_offset import READOUTS, angle_to_b0_deg, read
 
 from .errors import SegmenterError
 from .normalize import normalize_image
+from .weight_files import torch_load
 
 TIP_REFINER_FORMAT = "needle-console/tip-refiner"
 TIP_REFINER_FORMAT_VERSION = 1
@@ -151,13 +150,7 @@ def read_refiner_file(p: Path, fmt: str, version: int, what: str, net: nn.Module
     """Read a refiner weight file (``torch.load(weights_only=True)``), check its format and version, load its
     ``state_dict`` into ``net`` (strict, finite) and return the file's dictionary; a :class:`SegmenterError`
     naming the file and what is wrong otherwise. ``what`` names the kind of file in the messages."""
-    if not p.is_file():
-        raise SegmenterError(f"{p}: {what} weight file not found")
-    try:
-        blob = torch.load(p, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, ValueError, OSError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise SegmenterError(f"{p}: not a readable torch weight file (corrupted or truncated?): {first}") from exc
+    blob = torch_load(p, what)
     if not isinstance(blob, dict) or blob.get("format") != fmt:
         got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
         raise SegmenterError(f"{p}: 'format' is {got!r}, expected {fmt!r} (not a {what} file)")

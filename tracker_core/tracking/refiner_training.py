@@ -342,8 +342,8 @@ def train_one(kind: Kind, args: argparse.Namespace, log: Callable[[str], None] =
 
     from tracker_core.segmentation import DEFAULT_WEIGHTS
     from tracker_core.segmentation.centre_refiner import PATCH_MM, CentreRefiner, save_centre_refiner
-    from tracker_core.segmentation.errors import file_sha256
     from tracker_core.segmentation.tip_refiner import PATCH_ACROSS_MM, PATCH_ALONG_MM, TipRefiner, save_tip_refiner
+    from tracker_core.segmentation.weight_files import file_sha256
 
     torch.set_num_threads(int(args.threads))
     out = Path(args.out)
