@@ -7,7 +7,8 @@ pre-op flow, the initial 10 mm insertion, a manual insertion to the trial's dept
 A drawn lesion whose plan is refused is replaced by the next draw for the same depth (``refused_draws``
 in the trial's row). Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
 (``ProcedureConfig.axis_in_plane_fusion``; default: its default, on), ``tip_refiner=none|PATH``
-(``ProcedureConfig.tip_refiner``; default: the shipped refiner with the shipped segmenter).
+(``ProcedureConfig.tip_refiner``; default: the shipped refiner with the shipped segmenter), ``centre_refiner=none|PATH``
+(the same for ``ProcedureConfig.centre_refiner``).
 """
 
 from __future__ import annotations
@@ -44,11 +45,12 @@ class _PlanRefusedError(RuntimeError):
 
 def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
               axis_in_plane_fusion: bool = ProcedureConfig.axis_in_plane_fusion,
-              tip_refiner: str | None = None) -> dict[str, Any]:
+              tip_refiner: str | None = None, centre_refiner: str | None = None) -> dict[str, Any]:
     refusals: list[str] = []
     for draw in range(MAX_DRAWS):
         try:
-            row = _one_draw(seed, draw, depth_mm, updates, segmenter, axis_in_plane_fusion, tip_refiner)
+            row = _one_draw(seed, draw, depth_mm, updates, segmenter, axis_in_plane_fusion, tip_refiner,
+                            centre_refiner)
         except _PlanRefusedError as exc:
             refusals.append(str(exc))
             continue
@@ -58,7 +60,8 @@ def one_trial(seed: int, depth_mm: float, updates: int, segmenter: str | None,
 
 
 def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: str | None,
-              axis_in_plane_fusion: bool, tip_refiner: str | None = None) -> dict[str, Any]:
+              axis_in_plane_fusion: bool, tip_refiner: str | None = None,
+              centre_refiner: str | None = None) -> dict[str, Any]:
     rng = np.random.default_rng([seed, 11] if draw == 0 else [seed, 11, draw])
     sc = Scenario(seed=seed, lesion=LesionSpec(center_patient_mm=random_lesion_centre(rng)),
                   step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
@@ -69,7 +72,8 @@ def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: st
         cfg = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
                               scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
                               robot_port=suite.robot.port, act_on_estimates=False, segmenter=segmenter,
-                              axis_in_plane_fusion=axis_in_plane_fusion, tip_refiner=tip_refiner)
+                              axis_in_plane_fusion=axis_in_plane_fusion, tip_refiner=tip_refiner,
+                              centre_refiner=centre_refiner)
         proc = BiopsyProcedure(cfg)
         w = ProcedureWorker(proc, synchronous=True)
         refused: list[str] = []
@@ -117,7 +121,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if fusion not in ("0", "1"):
         raise ValueError(f"axis_in_plane_fusion must be 0 or 1, got {fusion!r}")
     trials = [one_trial(args.seed * 1000 + i, float(d), updates, opts.get("segmenter"), fusion == "1",
-                        opts.get("tip_refiner"))
+                        opts.get("tip_refiner"), opts.get("centre_refiner"))
               for i, d in enumerate(tqdm(depths, desc="tip-accuracy"))]
     errs = np.array([t["tip_error_mm"] for t in trials if "tip_error_mm" in t])
     angs = np.array([t["axis_error_deg"] for t in trials if "axis_error_deg" in t])

@@ -77,8 +77,8 @@ class ProcedureConfig:
     only with the segmenter it was trained for (the shipped one), else the offset table alone; ``"none"``: the
     table alone; a path: that file, which must have been trained for the segmenter in use."""
     centre_refiner: str | None = None
-    """The learned cross-section centre refiner's weights (docs/tracking.md, "Axis"); as ``tip_refiner``, with the
-    masks' centroids where it is not used."""
+    """The learned cross-section centre refiner's weights (docs/tracking.md, "The axis from the cross-sections");
+    as ``tip_refiner``, with the masks' centroids where it is not used."""
     closed_loop: bool = True
     """False: insert along the plan with kinematics only (the paper's first experiment)."""
     insert_step_mm: float = 5.0

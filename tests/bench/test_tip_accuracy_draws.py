@@ -17,7 +17,8 @@ from console.bench import tip_accuracy
 
 def _refusing(refuse: set[int], calls: list[int]) -> Callable[..., dict[str, Any]]:
     def fake(seed: int, draw: int, depth_mm: float, updates: int, segmenter: str | None,
-             axis_in_plane_fusion: bool, tip_refiner: str | None = None) -> dict[str, Any]:
+             axis_in_plane_fusion: bool, tip_refiner: str | None = None,
+             centre_refiner: str | None = None) -> dict[str, Any]:
         calls.append(draw)
         if draw in refuse:
             raise tip_accuracy._PlanRefusedError(f"trial seed={seed}, draw {draw}: target not reachable")

@@ -92,6 +92,7 @@ def _tiny_refiner(tmp_path: Path, name: str = "r.pt") -> Path:
 def test_a_saved_refiner_loads_back_and_gives_the_same_offsets_clipped_to_its_range(tmp_path: Path) -> None:
     torch.manual_seed(0)
     net = TipRefinerNet()
+    wide = load_tip_refiner(save_tip_refiner(tmp_path / "wide.pt", net, (-1e6, 1e6), "a" * 64))
     p = save_tip_refiner(tmp_path / "r.pt", net, (-0.01, 0.01), "a" * 64)
     ref = load_tip_refiner(p)
     assert ref.segmenter_sha256 == "a" * 64 and ref.offset_range_mm == (-0.01, 0.01)
@@ -103,6 +104,8 @@ def test_a_saved_refiner_loads_back_and_gives_the_same_offsets_clipped_to_its_ra
     tip = (T @ np.array([96.0, 96.0, 0.0, 1.0]))[:3]
     got = ref.offset_mm(img, prob, T, tip, axis, B0)
     direct = TipRefiner(net, (-1e6, 1e6), "a" * 64).offset_mm(img, prob, T, tip, axis, B0)
+    assert abs(direct) > 0.01  # so the clip below is exercised, and the unclipped round trip checks the weights
+    assert wide.offset_mm(img, prob, T, tip, axis, B0) == direct
     assert got == float(np.clip(direct, -0.01, 0.01))
     # any dtype or scale of the image gives the same offset (normalised as the segmenter normalises)
     assert np.isclose(ref.offset_mm((img * 40).astype(np.uint16), prob, T, tip, axis, B0), got, atol=1e-6)

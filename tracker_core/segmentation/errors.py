@@ -14,4 +14,3 @@ def check_kind(kind: str) -> str:
     if kind not in KIND_CHANNEL:
         raise SegmenterError(f"kind must be one of {list(KINDS)}, got {kind!r}")
     return kind
-

@@ -99,8 +99,8 @@ class NeedleSegmenter:
         self.min_area_px = int(min_area_px)
         self.group_px = int(group_px)
         self.meta = dict(meta or {})
-        #: SHA-256 of the weight file it was loaded from (None if built in memory): a tip refiner is trained
-        #: for one segmenter and used only with it.
+        #: SHA-256 of the weight file it was loaded from (None if built in memory): the learned refiners are
+        #: trained for one segmenter and used only with it.
         self.weights_sha256: str | None = None
         # A fused copy: the caller's model (e.g. the one being trained) is left as it is.
         self._net = _fuse(copy.deepcopy(model)).to(memory_format=torch.channels_last)  # type: ignore[call-overload]

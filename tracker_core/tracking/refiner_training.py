@@ -141,7 +141,8 @@ def generate_samples(kind: Kind, n: int, seed: int, phantom_seeds: Sequence[int]
                 continue
             res = sim.slice(pose, needle, shape=(192, 192), spacing=(1.5, 1.5), thickness_mm=thick)
             T = res.T_patient_pixel
-            det = gate_refined(seg.segment(res.image, "refined"), T, line, 15.0, 0.5)
+            dets, prob = seg.segment_with_probability(res.image, "refined")
+            det = gate_refined(dets, T, line, 15.0, 0.5)
             if det is None:
                 continue
             try:
@@ -152,7 +153,7 @@ def generate_samples(kind: Kind, n: int, seed: int, phantom_seeds: Sequence[int]
                 continue
             a = np.asarray(est.axis_patient)
             art = np.asarray(est.artifact_tip_patient)
-            P.append(tip_patch(normalize_image(res.image), seg.probability(res.image, "refined"), T, art, a))
+            P.append(tip_patch(normalize_image(res.image), prob, T, art, a))
             Z.append(tip_scalars(a, T, B0_PATIENT))
             Y.append(float((target - art) @ a))
             B.append(float((np.asarray(est.tip_patient) - target) @ a))
@@ -166,7 +167,8 @@ def generate_samples(kind: Kind, n: int, seed: int, phantom_seeds: Sequence[int]
             for pose in (plan.entry, plan.tip):
                 res = sim.slice(pose, needle, shape=(192, 192), spacing=(1.5, 1.5), thickness_mm=thick)
                 T = res.T_patient_pixel
-                hit = gate_cross_section(seg.segment(res.image, "axial"), T, line, 15.0)
+                dets, prob = seg.segment_with_probability(res.image, "axial")
+                hit = gate_cross_section(dets, T, line, 15.0)
                 if hit is None:
                     continue
                 det, _ = hit
@@ -177,7 +179,7 @@ def generate_samples(kind: Kind, n: int, seed: int, phantom_seeds: Sequence[int]
                 if not 0.0 < float((cross - entry) @ d) < depth:
                     continue
                 v = cross - c
-                P.append(centre_patch(normalize_image(res.image), seg.probability(res.image, "axial"), T, c, e1, e2))
+                P.append(centre_patch(normalize_image(res.image), prob, T, c, e1, e2))
                 Z.append(centre_scalars(T, line.direction_patient, B0_PATIENT, e1, e2))
                 Y.append([float(v @ e1), float(v @ e2)])
                 B.append([-float(v @ e1), -float(v @ e2)])
@@ -378,7 +380,7 @@ def train_one(kind: Kind, args: argparse.Namespace, log: Callable[[str], None] =
         norms = np.linalg.norm(pred, axis=1, keepdims=True)
         pred = pred * np.minimum(1.0, m / np.maximum(norms, 1e-12))
         centre = CentreRefiner(net, m, sha)
-        ms = _time_calls(lambda: centre.centre_patient(img, prob, np.diag([1.5, 1.5, 1.0, 1.0]), [96.0, 96.0, 0.0],
+        ms = _time_calls(lambda: centre.centre_patient(img, prob, T, [96.0, 96.0, 0.0],
                                                        [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]))
         stats.update(patch_shape=[2, len(PATCH_MM), len(PATCH_MM)], max_offset_mm=m,
                      test_refiner=error_stats(pred - test.targets))

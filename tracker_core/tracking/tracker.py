@@ -696,8 +696,9 @@ class ThreeSliceTracker:
 
     def _refine_centre(self, centroid: FloatArray, img: NDArray[np.generic], prob: NDArray[np.floating],
                        T: FloatArray, needle: NeedleLine) -> FloatArray:
-        """The centre refiner's crossing in place of the mask's centroid (docs/tracking.md, "Axis"); the centroid,
-        and the failure counted, if the refiner cannot read this slice or puts the crossing off the slice."""
+        """The centre refiner's crossing in place of the mask's centroid (docs/tracking.md, "The axis from the
+        cross-sections"); the centroid, and the failure counted, if the refiner cannot read this slice or puts the
+        crossing off the slice."""
         assert self.centre_refiner is not None
         try:
             c = np.asarray(self.centre_refiner.centre_patient(img, prob, T, centroid, needle.direction_patient,
