@@ -11,8 +11,8 @@ A patch is sampled around the mask's centroid on a grid aligned with the physics
 of B0's projection (the readout's where B0 runs nearly along the normal), ``e2 = n × e1`` — ±6 mm at 0.75 mm,
 from the normalised image and the segmenter's ``axial`` probability. A small network, given also cos θ (needle to
 B0) and the readout direction in (e1, e2), returns the crossing's offset from the centroid (mm, along e1 and e2),
-clipped to ``max_offset_mm``. Trained on simulated cross-sections (``python -m
-tracker_core.tracking.centre_refiner_training``) segmented by one segmenter, whose SHA-256 the file records.
+clipped to ``max_offset_mm``. Trained on simulated cross-sections (``needle-console train-refiners --kind
+centre``) segmented by one segmenter, whose SHA-256 the file records.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
-from scipy import ndimage
 from torch import nn
 
 from tracker_core.geometry import check_affine
@@ -30,7 +29,8 @@ from tracker_core.localization.tip_offset import angle_to_b0_deg
 
 from .errors import SegmenterError
 from .normalize import normalize_image
-from .tip_refiner import read_refiner_file
+from .plane_patch import sample_plane_grid
+from .weight_files import read_refiner_file
 
 CENTRE_REFINER_FORMAT = "needle-console/centre-refiner"
 CENTRE_REFINER_FORMAT_VERSION = 1
@@ -60,18 +60,10 @@ def centre_frame(T_patient_pixel: ArrayLike, b0_patient: ArrayLike
 def centre_patch(image01: NDArray[np.floating], probability: NDArray[np.floating], T_patient_pixel: ArrayLike,
                  centre_patient: ArrayLike, e1: ArrayLike, e2: ArrayLike) -> NDArray[np.float32]:
     """``(2, len(PATCH_MM), len(PATCH_MM))``: both maps sampled bilinearly at ``centre + x·e1 + y·e2``."""
-    T = check_affine(T_patient_pixel, "T_patient_pixel")
-    img = np.asarray(image01, dtype=np.float64)
-    prob = np.asarray(probability, dtype=np.float64)
-    if img.ndim != 2 or prob.shape != img.shape:
-        raise ValueError(f"image and probability must be 2D arrays of one shape, got {img.shape} and {prob.shape}")
-    c = np.asarray(centre_patient, dtype=np.float64).reshape(3)
-    a, b = np.asarray(e1, dtype=np.float64), np.asarray(e2, dtype=np.float64)
-    pts = c[None, None, :] + PATCH_MM[:, None, None] * a + PATCH_MM[None, :, None] * b
-    uv = np.linalg.lstsq(T[:3, :2], (pts.reshape(-1, 3) - T[:3, 3]).T, rcond=None)[0]
-    shape = (len(PATCH_MM), len(PATCH_MM))
-    out = [ndimage.map_coordinates(x, [uv[1], uv[0]], order=1, mode="nearest").reshape(shape) for x in (img, prob)]
-    return np.stack(out).astype(np.float32)
+    if np.ndim(image01) != 2 or np.shape(probability) != np.shape(image01):
+        raise ValueError(f"image and probability must be 2D arrays of one shape, got {np.shape(image01)} and "
+                         f"{np.shape(probability)}")
+    return sample_plane_grid((image01, probability), T_patient_pixel, centre_patient, e1, e2, PATCH_MM, PATCH_MM)
 
 
 def centre_scalars(T_patient_pixel: ArrayLike, axis_patient: ArrayLike, b0_patient: ArrayLike,

@@ -23,7 +23,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
-from scipy import ndimage
 from torch import nn
 
 from tracker_core.geometry import check_affine
@@ -31,7 +30,8 @@ from tracker_core.localization.tip_offset import READOUTS, angle_to_b0_deg, read
 
 from .errors import SegmenterError
 from .normalize import normalize_image
-from .weight_files import torch_load
+from .plane_patch import sample_plane_grid
+from .weight_files import read_refiner_file
 
 TIP_REFINER_FORMAT = "needle-console/tip-refiner"
 TIP_REFINER_FORMAT_VERSION = 1
@@ -51,10 +51,9 @@ def tip_patch(image01: NDArray[np.floating], probability: NDArray[np.floating], 
     ``probability`` (both the slice's shape) sampled bilinearly at ``tip + s·a + l·(n × a)``, with ``a`` the
     axis projected into the slice's plane and ``n`` its normal (edge values beyond the image)."""
     T = check_affine(T_patient_pixel, "T_patient_pixel")
-    img = np.asarray(image01, dtype=np.float64)
-    prob = np.asarray(probability, dtype=np.float64)
-    if img.ndim != 2 or prob.shape != img.shape:
-        raise ValueError(f"image and probability must be 2D arrays of one shape, got {img.shape} and {prob.shape}")
+    if np.ndim(image01) != 2 or np.shape(probability) != np.shape(image01):
+        raise ValueError(f"image and probability must be 2D arrays of one shape, got {np.shape(image01)} and "
+                         f"{np.shape(probability)}")
     A = T[:3, :2]
     n = np.cross(A[:, 0], A[:, 1])
     n /= float(np.linalg.norm(n))
@@ -64,15 +63,8 @@ def tip_patch(image01: NDArray[np.floating], probability: NDArray[np.floating], 
     if na < 1e-6:
         raise ValueError("the needle axis is perpendicular to the slice: no patch along it")
     a /= na
-    across = np.cross(n, a)
-    tip = np.asarray(tip_patient, dtype=np.float64).reshape(3)
-    pts = (tip[None, None, :] + PATCH_ALONG_MM[:, None, None] * a + PATCH_ACROSS_MM[None, :, None] * across)
-    # Pixel (u, v) of each point: least squares against the slice's two in-plane columns (exact in the plane).
-    uv = np.linalg.lstsq(A, (pts.reshape(-1, 3) - T[:3, 3]).T, rcond=None)[0]
-    coords = [uv[1], uv[0]]  # image[v, u]
-    shape = (len(PATCH_ALONG_MM), len(PATCH_ACROSS_MM))
-    out = [ndimage.map_coordinates(x, coords, order=1, mode="nearest").reshape(shape) for x in (img, prob)]
-    return np.stack(out).astype(np.float32)
+    return sample_plane_grid((image01, probability), T, tip_patient, a, np.cross(n, a), PATCH_ALONG_MM,
+                             PATCH_ACROSS_MM)
 
 
 def tip_scalars(axis_patient: ArrayLike, T_patient_pixel: ArrayLike, b0_patient: ArrayLike) -> NDArray[np.float32]:
@@ -144,35 +136,6 @@ def save_tip_refiner(path: str | Path, net: TipRefinerNet, offset_range_mm: tupl
                 "offset_range_mm": [float(offset_range_mm[0]), float(offset_range_mm[1])],
                 "segmenter_sha256": str(segmenter_sha256), "meta": dict(meta or {})}, p)
     return p
-
-
-def read_refiner_file(p: Path, fmt: str, version: int, what: str, net: nn.Module) -> dict[str, object]:
-    """Read a refiner weight file (``torch.load(weights_only=True)``), check its format and version, load its
-    ``state_dict`` into ``net`` (strict, finite) and return the file's dictionary; a :class:`SegmenterError`
-    naming the file and what is wrong otherwise. ``what`` names the kind of file in the messages."""
-    blob = torch_load(p, what)
-    if not isinstance(blob, dict) or blob.get("format") != fmt:
-        got = blob.get("format") if isinstance(blob, dict) else type(blob).__name__
-        raise SegmenterError(f"{p}: 'format' is {got!r}, expected {fmt!r} (not a {what} file)")
-    if blob.get("format_version") != version:
-        raise SegmenterError(f"{p}: format_version {blob.get('format_version')!r} is not supported "
-                             f"(expected {version})")
-    state = blob.get("state_dict")
-    if not isinstance(state, dict):
-        raise SegmenterError(f"{p}: missing or malformed 'state_dict'")
-    try:
-        net.load_state_dict(state, strict=True)
-    except RuntimeError as exc:
-        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-        raise SegmenterError(f"{p}: weights do not match the {what}'s architecture: "
-                             f"{' '.join(lines[:3])[:400]}") from exc
-    for k, v in net.state_dict().items():
-        if not torch.all(torch.isfinite(v)):
-            raise SegmenterError(f"{p}: tensor {k!r} contains NaN or infinite values")
-    sha = blob.get("segmenter_sha256")
-    if not isinstance(sha, str) or len(sha) != 64:
-        raise SegmenterError(f"{p}: 'segmenter_sha256' must be a 64-digit hex digest, got {sha!r}")
-    return blob
 
 
 def load_tip_refiner(path: str | Path | None = None) -> TipRefiner:
