@@ -185,6 +185,20 @@ class ProcedureConfig:
     again (one noisy estimate right after a re-orientation must not trigger the next retraction)."""
 
 
+def line_weights(entries: FloatArray, tips: FloatArray, *, centre_sigma_mm: float, inset_mm: float,
+                 floor_deg: float) -> FloatArray:
+    """Normalised inverse-variance weights of needle-line estimates ``(entry, tip)`` (n × 3 each, patient mm)
+    of one needle line: an estimate's axis is seen over a baseline of about its length in tissue less the cut
+    insets, σ ≈ max(floor, atan(√2·σ_centre / baseline)) with the baseline at least 3 mm, so an estimate of the
+    needle when it was deeper counts more (a needle inserted from 15 to 40 mm along an unchanged line: its first
+    estimates' axes were several degrees off, the latest a fraction of one)."""
+    lengths = np.linalg.norm(np.asarray(tips, dtype=np.float64) - np.asarray(entries, dtype=np.float64), axis=1)
+    baseline = np.maximum(lengths - inset_mm, 3.0)
+    sigma = np.maximum(np.radians(floor_deg), np.arctan(np.sqrt(2.0) * centre_sigma_mm / baseline))
+    w = 1.0 / sigma**2
+    return np.asarray(w / float(w.sum()), dtype=np.float64)
+
+
 @dataclass
 class _Links:
     scanner: AccessIClient
@@ -669,16 +683,23 @@ class BiopsyProcedure:
         """The needle line averaged over the window (entry, unit axis), the tip on that line, and the latest
         confidence.
 
-        The tip depth is the median over the window of each estimate's depth advanced by the insertion
-        commanded since it (skipping loses a fraction of a step per millimetre, far less than one estimate's
-        error), so a few noisy masks do not move the tip the correction and the "reached" decision act on.
+        The line is the inverse-variance mean of the window's lines (:func:`line_weights`): the needle's line
+        does not change while only the insertion joint moves, but an estimate taken when it was deeper sees
+        its axis over a longer baseline. The tip depth is the median over the window of each estimate's depth
+        advanced by the insertion commanded since it (skipping loses a fraction of a step per millimetre, far
+        less than one estimate's error), so a few noisy masks do not move the tip the correction and the
+        "reached" decision act on.
         """
+        c = self.config
         E = np.array([w[0] for w in self._window])
+        T = np.array([w[1] for w in self._window])
         A = np.array([w[2] for w in self._window])
         A = A * np.sign(A @ A[-1])[:, None]
-        axis = A.mean(axis=0)
+        wts = line_weights(E, T, centre_sigma_mm=c.centre_sigma_mm, inset_mm=c.axis_baseline_inset_mm,
+                           floor_deg=c.axis_sigma_deg)
+        axis = wts @ A
         axis /= float(np.linalg.norm(axis))
-        entry = E.mean(axis=0)
+        entry = wts @ E
         depths = [float((w[1] - entry) @ axis) + (self._inserted_mm - w[4]) for w in self._window]
         tip_on_line = entry + float(np.median(depths)) * axis
         return entry, tip_on_line, axis, self._window[-1][3]
