@@ -13,7 +13,8 @@ estimates differ.
 
 Options (KEY=VALUE): ``trials=6`` (``--quick``: 2), ``seeds=a,b,...`` (the hit-rate bench's sphere seeds;
 default ``--seed``·1000 + 0 … trials−1), ``steps=10``, ``step_mm=5``, ``estimates=3``,
-``axis_in_plane_fusion=0|1``, ``fit_width_tilt=K`` and ``centre_sigma_mm=S`` (default: ProcedureConfig's),
+``axis_in_plane_fusion=0|1``, ``fit_width_tilt=K`` and ``centre_sigma_mm=S`` (default: the tracker's choice,
+0.3 mm with the centre refiner, 0.7 with centroids),
 ``segmenter=PATH``.
 Summary: ``axis_error_deg_mean`` / ``_median`` / ``_p90`` over all estimates, ``tip_error_mm_mean``, the same
 per depth step (``axis_error_deg_by_step``), and the FK's own direction error at the start (``fk_axis_error_deg``).
@@ -47,7 +48,7 @@ def _angle_deg(a: Any, b: Any) -> float:
 
 
 def one_trial(seed: int, steps: int, step_mm: float, estimates: int, fusion: bool, width_tilt: float,
-              segmenter: str | None, centre_sigma_mm: float = ProcedureConfig.centre_sigma_mm) -> dict[str, Any]:
+              segmenter: str | None, centre_sigma_mm: float | None = None) -> dict[str, Any]:
     sc = randomised_scenario(seed, lesion_kind="sphere", closed_loop=True)
     suite = suite_for_scenario(sc).start()
     got: list[ev.NeedleEstimate] = []
@@ -115,7 +116,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if fusion_opt not in ("0", "1"):
         raise ValueError(f"axis_in_plane_fusion must be 0 or 1, got {fusion_opt!r}")
     width_tilt = float(opts.get("fit_width_tilt", ProcedureConfig.fit_width_tilt))
-    centre_sigma = float(opts.get("centre_sigma_mm", ProcedureConfig.centre_sigma_mm))
+    centre_sigma = float(opts["centre_sigma_mm"]) if "centre_sigma_mm" in opts else None
     trials = [one_trial(s, steps, step_mm, per, fusion_opt == "1", width_tilt, opts.get("segmenter"), centre_sigma)
               for s in tqdm(seeds, desc="axis-insertion")]
     est = [r for t in trials for r in t["estimates"]]

@@ -10,7 +10,8 @@ A drawn lesion whose plan is refused (the target needs more of the insertion's t
 ``ProcedureConfig.insertion_reserve_mm``: nothing moves) is not a biopsy: it is recorded in
 ``refused_at_planning`` and the next seed is drawn, until ``trials`` biopsies ran (at most ``3 × trials`` draws).
 Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``, ``centre_sigma_mm=S``
-(``ProcedureConfig.centre_sigma_mm``; default its default).
+(``ProcedureConfig.centre_sigma_mm``; default the tracker's choice: 0.3 mm with the centre refiner, 0.7 with
+centroids; the summary records None then).
 """
 
 from __future__ import annotations
@@ -19,8 +20,6 @@ import argparse
 from typing import Any
 
 from tqdm import tqdm
-
-from console.worker.procedure import ProcedureConfig
 
 from .procedure_runs import extra_options, randomised_scenario, run_trial
 
@@ -32,7 +31,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     overrides = {"centre_sigma_mm": float(opts["centre_sigma_mm"])} if "centre_sigma_mm" in opts else None
     trials: list[dict[str, Any]] = []
     refusals: list[dict[str, Any]] = []
-    summary: dict[str, Any] = {"centre_sigma_mm": float(opts.get("centre_sigma_mm", ProcedureConfig.centre_sigma_mm))}
+    # None: the tracker's choice (0.3 mm with the centre refiner, 0.7 with centroids; ProcedureConfig.centre_sigma_mm)
+    summary: dict[str, Any] = {"centre_sigma_mm": overrides["centre_sigma_mm"] if overrides else None}
     for kind in kinds:
         hits = {True: 0, False: 0}
         false_claims = {True: 0, False: 0}

@@ -43,7 +43,14 @@ from robot_link.model_config import DEFAULT_ROBOT_CONFIG, RobotModelConfig
 from tracker_core.geometry import FloatArray, SlicePose, invert_transform, transform_points, transform_vectors
 from tracker_core.localization import FIT_WIDTH_TILT, NeedlePrior
 from tracker_core.scanner import AccessIClient, ImageStream, ScannerError, ScannerFrame, ScannerTimeout, load_licence
-from tracker_core.tracking import AxisEvent, EstimateEvent, MissEvent, ThreeSliceTracker, TrackerConfig
+from tracker_core.tracking import (
+    CENTRE_SIGMA_CENTROID_MM,
+    AxisEvent,
+    EstimateEvent,
+    MissEvent,
+    ThreeSliceTracker,
+    TrackerConfig,
+)
 from tracker_core.volume import Volume
 
 from . import events as ev
@@ -120,11 +127,16 @@ class ProcedureConfig:
     direction's σ)."""
     axis_sigma_deg: float = 1.5
     """1-σ error of one needle-axis estimate of a deep needle (docs/benchmarks.md, tracking core)."""
-    centre_sigma_mm: float = 0.7
+    centre_sigma_mm: float | None = None
     """1-σ error of one cross-section centre; with ``axis_baseline_inset_mm`` it sets the axis error of a
-    shallow needle, and so how far the predicted miss can be trusted. Also the tracker's
-    ``TrackerConfig.cross_section_sigma_mm`` (how much the cross-section axis counts against the FK's) when
-    ``tracker`` is not given."""
+    shallow needle, and so how far the predicted miss can be trusted and how the window's lines are weighted
+    (:func:`line_weights`). Also the tracker's ``TrackerConfig.cross_section_sigma_mm`` (how much the
+    cross-section axis counts against the FK's) when ``tracker`` is not given. None (the default): the tracker's
+    choice, 0.3 mm with the centre refiner and 0.7 mm with the masks' centroids
+    (``ThreeSliceTracker.centre_sigma_mm``). The centre refiner's median error is 0.19 mm (mean 0.29) on
+    held-out cross-sections; 0.3 in place of 0.7 took the axis of a needle 35–60 mm deep from 0.9–2.5° to
+    0.3–0.9° (``bench axis-insertion``) and, with the weighted window, the closed-loop sphere hit rate to 100 %
+    (docs/benchmarks.md, "hit-rate"; fifteenth session)."""
     axis_baseline_inset_mm: float = 11.0
     min_visible_mm: float = 8.0
     """After a retraction, the needle is re-inserted to at least this depth past the skin so that it stays
@@ -668,7 +680,8 @@ class BiopsyProcedure:
         # Two cross-sections (or the refined mask) see the axis over a baseline of about the needle's length in
         # tissue less the cut insets: the shorter it is, the worse the axis (σ ≈ √2·σ_centre / baseline).
         baseline = max(float(np.linalg.norm(tip_s - entry)) - c.axis_baseline_inset_mm, 3.0)
-        sigma_one = max(np.radians(c.axis_sigma_deg), float(np.arctan(np.sqrt(2.0) * c.centre_sigma_mm / baseline)))
+        sigma_one = max(np.radians(c.axis_sigma_deg),
+                        float(np.arctan(np.sqrt(2.0) * self.centre_sigma_mm / baseline)))
         # Estimates of a needle that has not moved share most of their error (the same geometry, artifact
         # and planes), so averaging them does not shrink it by √n.
         sigma = sigma_one
@@ -678,6 +691,16 @@ class BiopsyProcedure:
         self._act(ctx, plan)
         if self.n_updates >= c.max_updates and ctx.state is State.TRACKING:
             self._end_safely(ctx, "tracker", f"target not reached after {self.n_updates} updates")
+
+    @property
+    def centre_sigma_mm(self) -> float:
+        """σ of one cross-section centre (mm): ``ProcedureConfig.centre_sigma_mm``, or the tracker's own choice
+        (0.3 with the centre refiner, 0.7 with centroids; 0.7 before the tracker exists)."""
+        if self.config.centre_sigma_mm is not None:
+            return float(self.config.centre_sigma_mm)
+        if self.tracker is not None:
+            return float(self.tracker.centre_sigma_mm)
+        return CENTRE_SIGMA_CENTROID_MM
 
     def _smoothed(self) -> tuple[FloatArray, FloatArray, FloatArray, float]:
         """The needle line averaged over the window (entry, unit axis), the tip on that line, and the latest
@@ -695,7 +718,7 @@ class BiopsyProcedure:
         T = np.array([w[1] for w in self._window])
         A = np.array([w[2] for w in self._window])
         A = A * np.sign(A @ A[-1])[:, None]
-        wts = line_weights(E, T, centre_sigma_mm=c.centre_sigma_mm, inset_mm=c.axis_baseline_inset_mm,
+        wts = line_weights(E, T, centre_sigma_mm=self.centre_sigma_mm, inset_mm=c.axis_baseline_inset_mm,
                            floor_deg=c.axis_sigma_deg)
         axis = wts @ A
         axis /= float(np.linalg.norm(axis))

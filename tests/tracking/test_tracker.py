@@ -11,7 +11,10 @@ import pytest
 from tracker_core.localization import NeedlePrior, TipOffsetTable
 from tracker_core.segmentation import Detection
 from tracker_core.tracking import (
+    CENTRE_SIGMA_CENTROID_MM,
+    CENTRE_SIGMA_REFINED_MM,
     Acquisition,
+    AxisEstimate,
     AxisEvent,
     EstimateEvent,
     MissEvent,
@@ -1068,3 +1071,20 @@ def test_a_centre_refiner_that_fails_leaves_the_centroids_and_is_counted() -> No
     for purpose in ("entry", "tip"):
         assert np.allclose(trk._cross[purpose].centre_patient, base._cross[purpose].centre_patient)
     assert trk.centre_refiner_failures == 2 and "cannot read" in trk.centre_refiner_last_error
+
+
+def test_the_axis_trusts_refined_centres_more_than_centroids() -> None:
+    seg = ProbabilityThresholdSegmenter()
+    fk = NeedlePrior(np.zeros(3), np.array([0.0, 0.0, 1.0]), 30.0)
+    plain = ThreeSliceTracker(seg, prior=fk)
+    refined = ThreeSliceTracker(seg, prior=fk, centre_refiner=ShiftingCentreRefiner(0.0))
+    fixed = ThreeSliceTracker(seg, TrackerConfig(cross_section_sigma_mm=0.5), centre_refiner=ShiftingCentreRefiner(0.0))
+    assert plain.centre_sigma_mm == CENTRE_SIGMA_CENTROID_MM == 0.7
+    assert refined.centre_sigma_mm == CENTRE_SIGMA_REFINED_MM == 0.3
+    assert fixed.centre_sigma_mm == 0.5  # an explicit value wins
+    # with the FK prior (σ 3°) the refined centres' axis over a 20 mm baseline counts for more
+    ax = AxisEstimate(np.zeros(3), np.array([0.0, 0.0, 20.0]), np.array([0.0, 0.0, 1.0]), 0.0)
+    s_plain, s_ref = plain.axis_sigma_deg(ax), refined.axis_sigma_deg(ax)
+    img = lambda s: np.degrees(np.sqrt(2) * s / 20.0)  # noqa: E731
+    assert s_plain == pytest.approx(1 / np.sqrt(1 / img(0.7) ** 2 + 1 / 3.0**2))
+    assert s_ref == pytest.approx(1 / np.sqrt(1 / img(0.3) ** 2 + 1 / 3.0**2))

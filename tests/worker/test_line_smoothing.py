@@ -32,8 +32,7 @@ def test_weights_follow_the_baseline_and_stop_at_the_floor() -> None:
 
 
 def test_the_smoothed_axis_leans_on_the_deeper_estimates() -> None:
-    c = ProcedureConfig()
-    proc = BiopsyProcedure(c)
+    proc = BiopsyProcedure(ProcedureConfig(centre_sigma_mm=0.7))
     true_axis = np.array([0.6, 0.0, 0.8])
     entry = np.array([10.0, -20.0, 0.0])
     side = np.array([0.0, 1.0, 0.0])
@@ -52,3 +51,17 @@ def test_the_smoothed_axis_leans_on_the_deeper_estimates() -> None:
     assert ang < 1.0
     assert conf == 0.9
     assert float(np.linalg.norm(tip - (entry + 50.0 * axis))) < 0.5
+
+
+def test_the_procedure_takes_the_trackers_centre_sigma_unless_told() -> None:
+    from tracker_core.tracking import CENTRE_SIGMA_CENTROID_MM
+
+    assert BiopsyProcedure(ProcedureConfig()).centre_sigma_mm == CENTRE_SIGMA_CENTROID_MM  # no tracker yet
+    assert BiopsyProcedure(ProcedureConfig(centre_sigma_mm=0.45)).centre_sigma_mm == 0.45
+
+    class _Tracker:
+        centre_sigma_mm = 0.3
+
+    proc = BiopsyProcedure(ProcedureConfig())
+    proc.tracker = _Tracker()  # type: ignore[assignment]
+    assert proc.centre_sigma_mm == 0.3

@@ -33,6 +33,8 @@ from .tip_offset_calibration import (
     table_from_samples,
 )
 from .tracker import (
+    CENTRE_SIGMA_CENTROID_MM,
+    CENTRE_SIGMA_REFINED_MM,
     Acquisition,
     AxisEvent,
     EstimateEvent,
@@ -45,6 +47,8 @@ from .tracker import (
 )
 
 __all__ = [
+    "CENTRE_SIGMA_CENTROID_MM",
+    "CENTRE_SIGMA_REFINED_MM",
     "DEFAULT_ANGLES_DEG",
     "Acquisition",
     "AxisEstimate",

@@ -93,6 +93,12 @@ class Acquisition:
     """For ``search``: which neighbour plane (0-based); 0 otherwise."""
 
 
+#: σ of one cross-section centre read by the centre refiner, and of a mask's centroid (mm): the tracker's default
+#: ``TrackerConfig.cross_section_sigma_mm`` with and without a centre refiner.
+CENTRE_SIGMA_REFINED_MM = 0.3
+CENTRE_SIGMA_CENTROID_MM = 0.7
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """The tracker's settings (mm, degrees, seconds)."""
@@ -127,11 +133,14 @@ class TrackerConfig:
     prior_direction_sigma_deg: float = 3.0
     """Uncertainty of the FK's needle direction; the cross-section axis is fused with it by inverse
     variance, so a short baseline (shallow needle) leans on the kinematics and a long one on the image."""
-    cross_section_sigma_mm: float = 0.7
-    """Uncertainty of one cross-section centre (artifact lopsidedness, pixel quantisation). Measured in the
-    thirteenth session at about 0.45 mm (raw cross-section axes against the simulator's needle, 5–70 mm
-    baselines, ``bench axis-insertion``); 0.45 in place of 0.7 did not change that bench's axis error beyond its
-    spread, so the more cautious value is kept (docs/benchmarks.md, "axis-insertion")."""
+    cross_section_sigma_mm: float | None = None
+    """Uncertainty of one cross-section centre (artifact lopsidedness, pixel quantisation, the segmenter's mask);
+    None (the default): :data:`CENTRE_SIGMA_REFINED_MM` (0.3) when the tracker has a centre refiner, else
+    :data:`CENTRE_SIGMA_CENTROID_MM` (0.7). With the centre refiner (fourteenth session) the centres of held-out
+    simulated cross-sections are 0.19 mm median, 0.29 mm mean off (the mask's centroid: 0.72 / 0.82 mm). At 0.3
+    (since the fifteenth session; 0.7 before, whatever gave the centres) the FK direction, which skipped yaw or
+    pitch steps make wrong by several degrees, holds the axis of a needle 35–60 mm deep 0.3–0.9° off instead of
+    0.9–2.5° (docs/benchmarks.md, "axis-insertion")."""
     axis_in_plane_fusion: bool = True
     """Blend the refined mask's in-plane direction with the cross-section axis projected into the slice, by
     inverse variance (``locate_needle(through_plane_sigma_deg=...)``), in place of the blend with the predicted
@@ -629,11 +638,19 @@ class ThreeSliceTracker:
             return self.segmenter.segment(img, kind), None
         return self.segmenter.segment(img, kind, window=win), None  # type: ignore[call-arg]  # (checked at init)
 
+    @property
+    def centre_sigma_mm(self) -> float:
+        """σ of one cross-section centre the axis is weighted with (``TrackerConfig.cross_section_sigma_mm``,
+        or by default the centre refiner's or the centroid's)."""
+        if self.config.cross_section_sigma_mm is not None:
+            return float(self.config.cross_section_sigma_mm)
+        return CENTRE_SIGMA_REFINED_MM if self.centre_refiner is not None else CENTRE_SIGMA_CENTROID_MM
+
     def _axis_sigmas_rad(self, ax: AxisEstimate) -> tuple[float, float | None]:
         """σ of a cross-section axis's direction from the image, √2·σ_centre / baseline, and the prior's σ it
         is fused with (None: no fusion, no prior or ``prior_direction_sigma_deg`` ≤ 0), radians."""
         c = self.config
-        s_img = float(np.sqrt(2.0) * c.cross_section_sigma_mm / max(ax.baseline_mm, 1e-6))
+        s_img = float(np.sqrt(2.0) * self.centre_sigma_mm / max(ax.baseline_mm, 1e-6))
         if self._prior is None or c.prior_direction_sigma_deg <= 0:
             return s_img, None
         return s_img, float(np.radians(c.prior_direction_sigma_deg))
