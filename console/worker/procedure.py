@@ -135,8 +135,8 @@ class ProcedureConfig:
     choice, 0.3 mm with the centre refiner and 0.7 mm with the masks' centroids
     (``ThreeSliceTracker.centre_sigma_mm``). The centre refiner's median error is 0.19 mm (mean 0.29) on
     held-out cross-sections; 0.3 in place of 0.7 took the axis of a needle 35–60 mm deep from 0.9–2.5° to
-    0.3–0.9° (``bench axis-insertion``) and, with the weighted window, the closed-loop sphere hit rate to 100 %
-    (docs/benchmarks.md, "hit-rate"; fifteenth session)."""
+    0.3–0.9° (``bench axis-insertion``); with the weighted window the closed-loop sphere hit rate was 96 / 100
+    (94 before; docs/benchmarks.md, "hit-rate", fifteenth session)."""
     axis_baseline_inset_mm: float = 11.0
     min_visible_mm: float = 8.0
     """After a retraction, the needle is re-inserted to at least this depth past the skin so that it stays
@@ -205,10 +205,16 @@ def line_weights(entries: FloatArray, tips: FloatArray, *, centre_sigma_mm: floa
     needle when it was deeper counts more (a needle inserted from 15 to 40 mm along an unchanged line: its first
     estimates' axes were several degrees off, the latest a fraction of one)."""
     lengths = np.linalg.norm(np.asarray(tips, dtype=np.float64) - np.asarray(entries, dtype=np.float64), axis=1)
-    baseline = np.maximum(lengths - inset_mm, 3.0)
-    sigma = np.maximum(np.radians(floor_deg), np.arctan(np.sqrt(2.0) * centre_sigma_mm / baseline))
-    w = 1.0 / sigma**2
+    w = 1.0 / axis_sigma_rad(lengths, centre_sigma_mm=centre_sigma_mm, inset_mm=inset_mm, floor_deg=floor_deg) ** 2
     return np.asarray(w / float(w.sum()), dtype=np.float64)
+
+
+def axis_sigma_rad(length_mm: float | FloatArray, *, centre_sigma_mm: float, inset_mm: float,
+                   floor_deg: float) -> FloatArray:
+    """1-σ axis error (rad) of a needle seen ``length_mm`` long in tissue: max(floor, atan(√2·σ_centre /
+    baseline)), the baseline the length less the cut insets, at least 3 mm."""
+    baseline = np.maximum(np.asarray(length_mm, dtype=np.float64) - inset_mm, 3.0)
+    return np.asarray(np.maximum(np.radians(floor_deg), np.arctan(np.sqrt(2.0) * centre_sigma_mm / baseline)))
 
 
 @dataclass
@@ -679,9 +685,8 @@ class BiopsyProcedure:
         ahead = max(float((self.target_patient - tip_s) @ axis), 0.0)
         # Two cross-sections (or the refined mask) see the axis over a baseline of about the needle's length in
         # tissue less the cut insets: the shorter it is, the worse the axis (σ ≈ √2·σ_centre / baseline).
-        baseline = max(float(np.linalg.norm(tip_s - entry)) - c.axis_baseline_inset_mm, 3.0)
-        sigma_one = max(np.radians(c.axis_sigma_deg),
-                        float(np.arctan(np.sqrt(2.0) * self.centre_sigma_mm / baseline)))
+        sigma_one = float(axis_sigma_rad(float(np.linalg.norm(tip_s - entry)), centre_sigma_mm=self.centre_sigma_mm,
+                                         inset_mm=c.axis_baseline_inset_mm, floor_deg=c.axis_sigma_deg))
         # Estimates of a needle that has not moved share most of their error (the same geometry, artifact
         # and planes), so averaging them does not shrink it by √n.
         sigma = sigma_one
@@ -715,10 +720,10 @@ class BiopsyProcedure:
         """
         c = self.config
         E = np.array([w[0] for w in self._window])
-        T = np.array([w[1] for w in self._window])
+        tips = np.array([w[1] for w in self._window])
         A = np.array([w[2] for w in self._window])
         A = A * np.sign(A @ A[-1])[:, None]
-        wts = line_weights(E, T, centre_sigma_mm=self.centre_sigma_mm, inset_mm=c.axis_baseline_inset_mm,
+        wts = line_weights(E, tips, centre_sigma_mm=self.centre_sigma_mm, inset_mm=c.axis_baseline_inset_mm,
                            floor_deg=c.axis_sigma_deg)
         axis = wts @ A
         axis /= float(np.linalg.norm(axis))
