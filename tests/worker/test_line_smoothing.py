@@ -54,14 +54,17 @@ def test_the_smoothed_axis_leans_on_the_deeper_estimates() -> None:
 
 
 def test_the_procedure_takes_the_trackers_centre_sigma_unless_told() -> None:
-    from tracker_core.tracking import CENTRE_SIGMA_CENTROID_MM
+    from tracker_core.segmentation import load_segmenter
+    from tracker_core.tracking import CENTRE_SIGMA_CENTROID_MM, CENTRE_SIGMA_REFINED_MM, ThreeSliceTracker
 
     assert BiopsyProcedure(ProcedureConfig()).centre_sigma_mm == CENTRE_SIGMA_CENTROID_MM  # no tracker yet
     assert BiopsyProcedure(ProcedureConfig(centre_sigma_mm=0.45)).centre_sigma_mm == 0.45
-
-    class _Tracker:
-        centre_sigma_mm = 0.3
-
-    proc = BiopsyProcedure(ProcedureConfig())
-    proc.tracker = _Tracker()  # type: ignore[assignment]
-    assert proc.centre_sigma_mm == 0.3
+    seg = load_segmenter()
+    for config, want in ((ProcedureConfig(), CENTRE_SIGMA_REFINED_MM),  # the shipped segmenter: the refiner
+                         (ProcedureConfig(centre_refiner="none"), CENTRE_SIGMA_CENTROID_MM),
+                         (ProcedureConfig(centre_sigma_mm=0.45), 0.45)):
+        proc = BiopsyProcedure(config)
+        # the tracker as StartTracking builds it: the procedure's tracker config and its choice of refiner
+        proc.tracker = ThreeSliceTracker(seg, proc._tracker_config(), centre_refiner=proc.refiner_for("centre", seg))
+        assert proc.tracker.centre_sigma_mm == want
+        assert proc.centre_sigma_mm == want
