@@ -12,6 +12,9 @@ A drawn lesion whose plan is refused (the target needs more of the insertion's t
 Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``, ``centre_sigma_mm=S``
 (``ProcedureConfig.centre_sigma_mm``; default the tracker's choice: 0.3 mm with the centre refiner, 0.7 with
 centroids; the summary records None then).
+Every closed-loop trial that did not hit keeps its ``trace`` (console/bench/trial_trace.py: each estimate's
+error against the simulator's real needle, the skipped steps not yet corrected, each correction and state), so
+that a miss can be explained without re-running it: the run's timing, and so its skips, is not repeatable.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             pair: list[tuple[bool, dict[str, Any]]] = []
             for closed in (False, True):
                 sc = randomised_scenario(seed, lesion_kind=kind, closed_loop=closed)
-                rep = run_trial(sc, procedure_overrides=overrides).report
+                rep = run_trial(sc, procedure_overrides=overrides, trace=closed).report
                 if rep.get("refused_at_planning"):
                     refused.append({"lesion": kind, "seed": seed, "closed_loop": closed,
                                     "target_patient_mm": list(sc.target), "outcome": rep["outcome"]})
@@ -66,7 +69,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
                                "n_retractions": rep["n_retractions"], "n_tip_retreats": rep["n_tip_retreats"],
                                "n_kinematic_tips": rep["n_kinematic_tips"],
-                               "procedure_time_s": rep["procedure_time_s"]})
+                               "procedure_time_s": rep["procedure_time_s"],
+                               **({"trace": rep["trace"]} if closed and not hit else {})})
             done += 1
             bar.update()
         bar.close()

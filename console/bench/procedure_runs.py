@@ -19,6 +19,8 @@ from console.sim_suite import suite_for_scenario
 from console.worker.procedure import ProcedureConfig
 from tracker_core.scanner import simulator_licence_path
 
+from .trial_trace import TrialTrace
+
 log = logging.getLogger(__name__)
 
 
@@ -34,9 +36,12 @@ def extra_options(args: Any) -> dict[str, str]:
 
 
 def run_trial(scenario: Scenario, *, segmenter: Any = None, keep_events: bool = False,
-              procedure_overrides: dict[str, Any] | None = None, log_path: Any = None) -> RunResult:
-    """One headless procedure on a fresh suite set up from ``scenario``."""
+              procedure_overrides: dict[str, Any] | None = None, log_path: Any = None,
+              trace: bool = False) -> RunResult:
+    """One headless procedure on a fresh suite set up from ``scenario``. ``trace``: the report's ``trace`` holds
+    the trial's :class:`~console.bench.trial_trace.TrialTrace` records (each estimate against the truth)."""
     suite = suite_for_scenario(scenario).start()
+    tracer = TrialTrace(suite, scenario.target) if trace else None
     try:
         config = ProcedureConfig(scanner_url=suite.scanner_url, scanner_ws_url=suite.scanner_ws_url,
                                  scanner_ca_pem=suite.scanner_cert_pem, licence_file=simulator_licence_path(),
@@ -46,8 +51,11 @@ def run_trial(scenario: Scenario, *, segmenter: Any = None, keep_events: bool = 
                                  acquisition_s=scenario.slice_period_s)
         if procedure_overrides:
             config = replace(config, **procedure_overrides)
-        return run_procedure(config, scenario, sim=suite, segmenter=segmenter, keep_events=keep_events,
-                             log_path=log_path)
+        result = run_procedure(config, scenario, sim=suite, segmenter=segmenter, keep_events=keep_events,
+                               log_path=log_path, on_event=tracer)
+        if tracer is not None:
+            result.report["trace"] = tracer.records
+        return result
     finally:
         suite.stop()
 

@@ -22,8 +22,18 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
                   faults=(FaultSpec("skip", after_state="planned", params={"joint": "pitch", "steps": 4}),),
                   max_time_s=200.0)
     log = tmp_path / "proc.jsonl"
-    rep = run_trial(sc, log_path=log, procedure_overrides={"max_retractions": 10}).report
+    rep = run_trial(sc, log_path=log, procedure_overrides={"max_retractions": 10}, trace=True).report
     records = read_log(log)
+    # The bench's trace (console/bench/trial_trace.py): one record per estimate, in order, read against the
+    # simulator's real needle in the same patient frame (a frame error would put the tips centimetres off).
+    trace = [t for t in rep["trace"] if t["kind"] == "estimate"]
+    logged = [r for r in records if r["event"] == "NeedleEstimate"]
+    assert [t["tip_source"] for t in trace] == [r["tip_source"] for r in logged] and trace
+    errs = sorted(t["tip_err_mm"] for t in trace)
+    assert errs[len(errs) // 2] < 2.0
+    assert all(abs(t["tip_along_mm"]) <= t["tip_err_mm"] + 0.011 for t in trace)
+    assert abs(trace[0]["lost_steps"][4]) >= 4  # the pitch's lost tooth pitch, not yet re-referenced
+    assert rep["trace"][-1]["kind"] == "state"
     assert rep["n_updates"] >= 1 and any(r["event"] == "CorrectionApplied" for r in records)
     assert records[-1]["event"] == "ProcedureEnded" and records[-1]["outcome"] == rep["outcome"]
     # Every move of the tip cross-section toward the entry is reported as it happens and counted in the report.
