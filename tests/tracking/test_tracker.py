@@ -487,6 +487,69 @@ def test_a_dark_structure_fixed_in_the_tissue_ahead_of_an_advancing_needle_is_no
     assert max(_tip_error_at(e, world, 1.5 * (len(evs) - 1 - k)) for k, e in enumerate(evs)) < 1.5
 
 
+def _referenced_then(world: World, *, retract_mm: float, lost_mm: float, steps_mm: list[float],
+                     blob_ahead_mm: float | None = None) -> list[EstimateEvent]:
+    """Three image tips with the FK right make the reference; then the needle is retracted ``retract_mm`` by
+    the odometer, of which ``lost_mm`` the insertion joint skipped (the needle stays that much deeper than the FK
+    says), and imaged once after each insertion in ``steps_mm`` (0: held still). ``blob_ahead_mm``: a dark
+    structure fixed in the tissue that far beyond the tip at the first estimate after the retraction."""
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, axis_in_plane_fusion=False)
+    p = _fk_prior(world, 1.0, 1.0)
+    ins = world.depth
+
+    def prior() -> NeedlePrior:
+        return NeedlePrior(p.entry_patient, p.direction_patient, ins, inserted_mm=ins)
+
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    for _ in range(3):
+        assert _track_to_estimate(trk, world).estimate.tip_source == "image"
+    ins -= retract_mm
+    world.depth -= retract_mm - lost_mm
+    if blob_ahead_mm is not None:
+        world.blobs = ((world.tip + blob_ahead_mm * world.direction, 5.0),)
+    out = []
+    for step in steps_mm:
+        ins += step
+        world.depth += step
+        trk.update_prior(prior())
+        out.append(_track_to_estimate(trk, world))
+    return out
+
+
+def test_tips_beyond_the_reference_after_a_retraction_that_lost_steps_are_believed_once_they_advance() -> None:
+    # Retracted 10 mm by the odometer, 7.5 mm in fact (10 insertion steps skipped): the needle is 2.5 mm deeper
+    # than the reference predicts, beyond its 1.5 mm limit. Limited at first (it could be a lesion), believed
+    # once the offset held while the needle advanced 4 mm with the odometer; the reference then follows it.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=7)
+    evs = _referenced_then(world, retract_mm=10.0, lost_mm=2.5, steps_mm=[0.0, 2.0, 2.0, 2.0, 0.0])
+    assert [e.estimate.tip_source for e in evs] == ["kinematics", "kinematics", "image", "image", "image"]
+    depth_back = [6.0, 4.0, 2.0, 0.0, 0.0]  # how much shallower the needle was at each estimate than at the end
+    short = [float((world.tip - b * world.direction - e.estimate.tip_patient) @ world.direction)
+             for e, b in zip(evs, depth_back, strict=True)]
+    assert short[0] == pytest.approx(2.5, abs=0.75) and short[1] == pytest.approx(2.5, abs=0.75)  # stale
+    # Believed: the image's own tips (the synthetic masks' ends lie within 1.5 mm; measured 0.1–1.3 mm).
+    assert max(_tip_error_at(e, world, b) for e, b in zip(evs[2:], depth_back[2:], strict=True)) < 1.5
+
+
+def test_tips_beyond_the_reference_of_a_needle_held_still_are_not_believed() -> None:
+    # The same lost retraction, but the needle is only imaged again where it is: nothing tells a needle deeper
+    # than predicted from a lesion in line with it, so the tips stay at the prediction.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=7)
+    evs = _referenced_then(world, retract_mm=10.0, lost_mm=2.5, steps_mm=[0.0] * 5)
+    assert [e.estimate.tip_source for e in evs] == ["kinematics"] * 5
+
+
+def test_a_dark_structure_ahead_of_a_referenced_advancing_needle_is_not_believed() -> None:
+    # A retraction that lost nothing, then re-insertion toward a dark structure fixed in the tissue: the mask
+    # ends where the structure ends while the odometer advances, so the offsets do not agree and the tips stay
+    # at the (right) prediction.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=7)
+    evs = _referenced_then(world, retract_mm=10.0, lost_mm=0.0, steps_mm=[0.0, 1.5, 1.5, 1.5],
+                           blob_ahead_mm=4.0)
+    assert [e.estimate.tip_source for e in evs] == ["kinematics"] * 4
+    assert max(_tip_error_at(e, world, 1.5 * (len(evs) - 1 - k)) for k, e in enumerate(evs)) < 1.5
+
+
 def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_one_believed() -> None:
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=4)
     cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, max_kinematic_tips=3)

@@ -45,11 +45,14 @@ from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanne
 
 Purpose = Literal["entry", "tip", "refined", "search"]
 #: How an estimate's tip relates to the odometer prediction ("image": no usable reference yet, and not far
-#: beyond the FK tip; "agrees"; "limited": replaced by the prediction; "believed": short of it again and again,
-#: so taken, and the reference restarted from it; "limited_fk": no reference yet and far beyond the FK tip, so
-#: put at the FK depth; "advanced": far beyond the FK tip again and again while advancing with the insertion,
-#: so taken, and made the reference) and how far beyond it the image tip lay (mm).
-TipVerdict = tuple[Literal["image", "agrees", "limited", "believed", "limited_fk", "advanced"], float]
+#: beyond the FK tip; "agrees"; "limited": short of the prediction, replaced by it; "believed": short of it again
+#: and again, so taken, and the reference restarted from it; "limited_high": beyond the prediction, replaced by
+#: it; "limited_fk": no reference yet and far beyond the FK tip, so put at the FK depth; "advanced": far beyond
+#: the prediction (or, with no reference, the FK tip) again and again while advancing with the insertion, so
+#: taken, and made the reference) and how far beyond the prediction the image tip lay (mm; for "limited_high",
+#: "limited_fk" and "advanced": beyond the FK tip itself).
+TipVerdict = tuple[Literal["image", "agrees", "limited", "believed", "limited_high", "limited_fk", "advanced"],
+                   float]
 UpdatePath = Literal["full", "refined_only", "search"]
 
 
@@ -170,8 +173,9 @@ class TrackerConfig:
     tip_overshoot_mm: float = 1.5
     """A refined mask whose tip lies more than this beyond the predicted tip (the FK tip moved by the
     reference image tips' offset from it; the FK tip advances with the insertion commanded) is running into a
-    dark structure in line with the needle (the lesion it is entering, a duct): stepper skipping only ever
-    loses insertion, so the needle cannot be there. The estimate keeps the image's line and takes the
+    dark structure in line with the needle (the lesion it is entering, a duct): skipping during an insertion
+    only loses insertion, so the needle cannot be there (unless a retraction or a guide move lost steps, which
+    ``_limit_tip`` tells by the tips' moving with the insertion). The estimate keeps the image's line and takes the
     predicted depth (``tip_source="kinematics"``, confidence scaled by ``kinematic_tip_confidence``); see
     ``_limit_tip``, which also limits tips far short of it. 1.5 mm: closed-loop traces showed masks running
     1.5–6 mm into a 5 mm sphere lesion while the prediction was right to about 0.5 mm."""
@@ -360,8 +364,8 @@ class ThreeSliceTracker:
         #: Accepted image tips as (depth beyond the FK tip along the needle (mm), odometer reading), newest last.
         self._tip_refs: list[tuple[float, float]] = []
         self._rejected_tips: list[float] = []
-        #: Tips limited to the FK depth before any reference ("limited_fk"), in a row, as (depth beyond the FK
-        #: tip (mm), odometer reading), newest last.
+        #: Tips limited because they lay far beyond the prediction ("limited_high") or, before any reference, the
+        #: FK tip ("limited_fk"), in a row, as (depth beyond the FK tip (mm), odometer reading), newest last.
         self._fk_limited_tips: list[tuple[float, float]] = []
         #: How far (mm) the tip cross-section is planned behind its usual cut, and after how many retreats.
         self._tip_retreat_mm = 0.0
@@ -759,10 +763,12 @@ class ThreeSliceTracker:
         insertion moves, the FK tip advances by exactly the insertion commanded (the odometer), and a guide
         move carries the needle's insertion with it, so the reference holds across re-orientations; it is only
         trusted with an odometer (``NeedlePrior.inserted_mm``: the caller does not re-reference the insertion
-        from image tips), else nothing is limited. A tip beyond it by more than ``tip_overshoot_mm`` is a
-        dark structure in line with the needle — the lesion it is entering — and is always limited: stepper
-        skipping only loses insertion, so the needle cannot be there, and such a structure stays in line
-        estimate after estimate. A tip short of it by more than ``tip_undershoot_mm`` plus
+        from image tips), else nothing is limited. A tip beyond it by more than ``tip_overshoot_mm`` is
+        taken for a dark structure in line with the needle — the lesion it is entering — and limited, unless
+        such tips keep their offset from the FK tip while the insertion advances (believed, and made the
+        reference): a retraction or a guide move back along the needle that lost steps leaves the needle
+        deeper than the reference, and its tips then move with the insertion, which a structure fixed in the
+        tissue does not. A tip short of it by more than ``tip_undershoot_mm`` plus
         ``tip_undershoot_fraction`` of the insertion since is a needle seen only in part; after
         ``max_kinematic_tips`` limited estimates in a row whose own tips agree within ``tip_overshoot_mm`` (a
         persistent, consistent measurement: more likely a needle that did not advance than a fault), the image
@@ -783,11 +789,7 @@ class ThreeSliceTracker:
             lim = c.tip_overshoot_unreferenced_mm
             if lim <= 0 or beyond_fk <= lim:
                 return est, ("image", 0.0)
-            run = [*self._fk_limited_tips, (beyond_fk, float(pr.inserted_mm))][-c.max_kinematic_tips:]
-            offs = [r[0] for r in run]
-            ins = [r[1] for r in run]
-            if (len(run) >= c.max_kinematic_tips and max(offs) - min(offs) <= c.tip_overshoot_mm
-                    and max(ins) - min(ins) >= c.tip_advance_to_believe_mm):
+            if self._advanced_with_insertion(beyond_fk, float(pr.inserted_mm)):
                 return est, ("advanced", beyond_fk)
             return self._tip_moved_back(est, beyond_fk), ("limited_fk", beyond_fk)
         beyond = beyond_fk - float(np.median(agreeing))
@@ -799,7 +801,25 @@ class ThreeSliceTracker:
             recent = [*self._rejected_tips, beyond][-c.max_kinematic_tips:]
             if len(recent) >= c.max_kinematic_tips and max(recent) - min(recent) <= c.tip_overshoot_mm:
                 return est, ("believed", beyond)
-        return self._tip_moved_back(est, beyond), ("limited", beyond)
+            return self._tip_moved_back(est, beyond), ("limited", beyond)
+        # Far beyond the prediction. Stepper skipping loses commanded motion whichever way it goes: a retraction
+        # that lost steps, or a guide joint that lost them moving back along the needle (a re-orientation),
+        # leaves the needle deeper than the reference says. Such tips move with the insertion; a dark structure
+        # fixed in the tissue does not.
+        if self._advanced_with_insertion(beyond_fk, float(pr.inserted_mm)):
+            return est, ("advanced", beyond_fk)
+        return self._tip_moved_back(est, beyond), ("limited_high", beyond_fk)
+
+    def _advanced_with_insertion(self, beyond_fk_mm: float, inserted_mm: float) -> bool:
+        """Whether this tip, ``beyond_fk_mm`` beyond the FK tip at odometer reading ``inserted_mm``, ends a run of
+        ``max_kinematic_tips`` limited tips in a row whose offsets from the FK tip agree within
+        ``tip_overshoot_mm`` while the odometer advanced by at least ``tip_advance_to_believe_mm``."""
+        c = self.config
+        run = [*self._fk_limited_tips, (beyond_fk_mm, inserted_mm)][-c.max_kinematic_tips:]
+        offs = [r[0] for r in run]
+        ins = [r[1] for r in run]
+        return (len(run) >= c.max_kinematic_tips and max(offs) - min(offs) <= c.tip_overshoot_mm
+                and max(ins) - min(ins) >= c.tip_advance_to_believe_mm)
 
     def _tip_moved_back(self, est: NeedleEstimate, beyond_mm: float) -> NeedleEstimate:
         """The estimate with the image's line but its tip moved ``beyond_mm`` back along it (to the predicted
@@ -820,8 +840,11 @@ class ThreeSliceTracker:
         pr = self._prior
         if kind == "limited":
             self._rejected_tips.append(beyond)
+            self._fk_limited_tips = []
             return
-        if kind == "limited_fk":
+        if kind in ("limited_fk", "limited_high"):
+            if kind == "limited_high":
+                self._rejected_tips = []
             if pr is not None and pr.inserted_mm is not None:
                 self._fk_limited_tips.append((beyond, float(pr.inserted_mm)))
                 del self._fk_limited_tips[:-max(1, self.config.max_kinematic_tips)]
