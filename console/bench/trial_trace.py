@@ -36,9 +36,9 @@ class TrialTrace:
             self.records.append({"kind": "correction", "action": e.action,
                                  "predicted_miss_mm": round(float(e.predicted_miss_mm), 2),
                                  "offset_steps": list(e.q_offset_steps),
-                                 "reason": str(e.detail.get("reason", ""))[:200]})
+                                 "reason": str(e.detail.get("reason", ""))[:300]})
         elif isinstance(e, ev.StateChanged):
-            self.records.append({"kind": "state", "state": str(e.new), "reason": str(e.reason)[:200]})
+            self.records.append({"kind": "state", "state": str(e.new), "reason": str(e.reason)[:300]})
 
     def _estimate(self, e: ev.NeedleEstimate) -> dict[str, Any]:
         truth = self._sim.robot.truth()

@@ -191,6 +191,18 @@ class ProcedureConfig:
     and far from the target is inserted one step along its line: only just in tissue, it gives short,
     low-confidence masks and the cross-sections miss it, and holding it still changes nothing (hit-rate box
     seeds 28 and 47 ended after 12 holds at the initial 10 mm). The 12-hold limit still counts across it."""
+    min_retract_depth_mm: float = 38.0
+    """A retraction decided on a needle less deep than this in tissue (by the FK) and more than one insertion step
+    plus twice ``final_approach_margin_mm`` short of the target is deferred: the needle is inserted one step
+    along its line instead, and the decision is taken again on the deeper needle (0: retract wherever the paper's
+    rule says). The axis of a shallow needle is poor (its two cross-sections close together, and after a guide
+    move that lost yaw or pitch steps the cross-section axis still leans on the FK): traced sphere misses
+    re-oriented at 28–33 mm on axes 1–5° off, the joint fit split the miss wrongly between translation and yaw or
+    pitch, and each re-orientation took off only ~40 % of the lateral miss (seed 100009: 11.8, 7.1, 5.2, 2.5 mm),
+    until four retractions had been spent. Deeper, the axis is 0.3–0.9° good (``bench axis-insertion``), and
+    the retraction that follows re-orients once. The deferred step re-references the joint counts as any
+    "continue" does (``min_estimates_to_reref``). 38 mm:
+    about where the axis-insertion runs' axes fell under 1°, and short of the lesions' 45–75 mm."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
@@ -775,6 +787,7 @@ class BiopsyProcedure:
         assert links is not None
         c = self.config
         offset = [] if plan.estimate is None else [round(float(v)) for v in plan.estimate.offset_steps]
+        plan = self._deferred_retraction(plan)
         ctx.publish(ev.CorrectionApplied(action=plan.decision if plan.reref_steps is None or plan.decision != "continue"
                                          else "reref", q_offset_steps=offset,
                                          predicted_miss_mm=float(plan.miss_mm) if np.isfinite(plan.miss_mm) else -1.0,
@@ -870,6 +883,22 @@ class BiopsyProcedure:
         self.n_corrections += 1
         self._ensure_visible(ctx)
         self._after_motion(guide_moved=plan.joints_setpoint is not None)
+
+    def _deferred_retraction(self, plan: CorrectionPlan) -> CorrectionPlan:
+        """The plan, or, for a retraction on a needle too shallow to re-orient on (``min_retract_depth_mm``), one
+        insertion step along its line ("continue", its reason saying so; the re-reference is kept)."""
+        c = self.config
+        if plan.decision != "retract" or c.min_retract_depth_mm <= 0:
+            return plan
+        fk = self._fk_in_tissue()
+        ahead = float(plan.ahead_mm)
+        if fk is None or fk[0] >= c.min_retract_depth_mm or not np.isfinite(ahead) \
+                or ahead <= c.insert_step_mm + 2 * c.final_approach_margin_mm:
+            return plan
+        return replace(plan, decision="continue", insert_mm=None, joints_setpoint=None,
+                       reason=f"retraction deferred: the needle is {fk[0]:.1f} mm in tissue (< "
+                              f"{c.min_retract_depth_mm:.0f} mm), too shallow for its axis to re-orient on; one "
+                              f"insertion step along its line first ({plan.reason})")
 
     def _advance_to_be_seen(self, ctx: WorkerContext, why: str) -> None:
         """After ``holds_before_advance`` holds in a row on a needle still shallow (less than
