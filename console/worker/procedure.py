@@ -201,8 +201,9 @@ class ProcedureConfig:
     pitch, and each re-orientation took off only ~40 % of the lateral miss (seed 100009: 11.8, 7.1, 5.2, 2.5 mm),
     until four retractions had been spent. Deeper, the axis is 0.3–0.9° good (``bench axis-insertion``), and
     the retraction that follows re-orients once. The deferred step re-references the joint counts as any
-    "continue" does (``min_estimates_to_reref``). 38 mm:
-    about where the axis-insertion runs' axes fell under 1°, and short of the lesions' 45–75 mm."""
+    "continue" does (``min_estimates_to_reref``). 38 mm: the axis-insertion runs' axes were under 1° from 35 mm
+    on, and the traced hit-rate lesions lay 70–85 mm deep. Measured (sixteenth session, docs/benchmarks.md,
+    hit-rate): sphere 99 / 100 (96 before), box 100 / 100, a quarter fewer retractions."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
