@@ -129,6 +129,8 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
         "n_retractions": s["n_retractions"],
         "n_tip_retreats": s["n_tip_retreats"],
         "n_kinematic_tips": s["n_kinematic_tips"],
+        "n_tip_refiner_failures": s["n_tip_refiner_failures"],
+        "n_centre_refiner_failures": s["n_centre_refiner_failures"],
         "procedure_time_s": wall_s,
         "closed_loop": scenario.closed_loop,
         "scenario": scenario.source,

@@ -69,6 +69,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
                                "n_retractions": rep["n_retractions"], "n_tip_retreats": rep["n_tip_retreats"],
                                "n_kinematic_tips": rep["n_kinematic_tips"],
+                               "n_refiner_failures": [rep["n_tip_refiner_failures"],
+                                                      rep["n_centre_refiner_failures"]],
                                "procedure_time_s": rep["procedure_time_s"],
                                **({"trace": rep["trace"]} if closed and not hit else {})})
             done += 1

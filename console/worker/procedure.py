@@ -1174,6 +1174,9 @@ class BiopsyProcedure:
             "n_frames_skipped": self.n_frames_skipped,
             "n_tip_retreats": 0 if self.tracker is None else self.tracker.tip_retreats_total,
             "n_kinematic_tips": self.n_kinematic_tips,
+            # Slices the learned refiners could not read (the tip's table offset / the mask's centroid was used).
+            "n_tip_refiner_failures": 0 if self.tracker is None else self.tracker.tip_refiner_failures,
+            "n_centre_refiner_failures": 0 if self.tracker is None else self.tracker.centre_refiner_failures,
             "final_tip_patient_mm": None if le is None else le.tip_patient,
             "target_patient_mm": None if self.target_patient is None else self.target_patient.tolist(),
             "final_tip_to_target_mm": None if le is None else le.tip_to_target_mm,

@@ -1104,10 +1104,11 @@ class ShiftingCentreRefiner:
         return out
 
 
-def _first_axis(centre: ShiftingCentreRefiner | None) -> tuple[AxisEvent, ThreeSliceTracker]:
+def _first_axis(centre: ShiftingCentreRefiner | None,
+                config: TrackerConfig | None = None) -> tuple[AxisEvent, ThreeSliceTracker]:
     world = World([40.0, 10.0, -5.0], [-1.0, 0.3, 0.4], 45.0, seed=7)
-    trk = ThreeSliceTracker(ProbabilityThresholdSegmenter(), tip_offset=ZERO, prior=_fk_prior(world, 2.0, 2.0),
-                            centre_refiner=centre)
+    trk = ThreeSliceTracker(ProbabilityThresholdSegmenter(), config, tip_offset=ZERO,
+                            prior=_fk_prior(world, 2.0, 2.0), centre_refiner=centre)
     for _ in range(6):
         _, ev = _step(trk, world)
         if isinstance(ev, AxisEvent):
@@ -1134,6 +1135,35 @@ def test_a_centre_refiner_that_fails_leaves_the_centroids_and_is_counted() -> No
     for purpose in ("entry", "tip"):
         assert np.allclose(trk._cross[purpose].centre_patient, base._cross[purpose].centre_patient)
     assert trk.centre_refiner_failures == 2 and "cannot read" in trk.centre_refiner_last_error
+
+
+class OneSliceFailingCentreRefiner(ShiftingCentreRefiner):
+    """Reads every cross-section but the first (no shift)."""
+
+    def centre_patient(self, image: np.ndarray, probability: np.ndarray, T_patient_pixel: np.ndarray,
+                       centroid_patient: np.ndarray, axis_patient: np.ndarray, b0_patient: np.ndarray) -> np.ndarray:
+        self.shift_mm = None if not self.calls else 0.0
+        return super().centre_patient(image, probability, T_patient_pixel, centroid_patient, axis_patient,
+                                      b0_patient)
+
+
+@pytest.mark.parametrize("refiner, expected", [
+    (lambda: ShiftingCentreRefiner(0.0), (CENTRE_SIGMA_REFINED_MM, CENTRE_SIGMA_REFINED_MM)),
+    (lambda: ShiftingCentreRefiner(None), (CENTRE_SIGMA_CENTROID_MM, CENTRE_SIGMA_CENTROID_MM)),
+    (lambda: OneSliceFailingCentreRefiner(0.0),
+     (CENTRE_SIGMA_CENTROID_MM, CENTRE_SIGMA_REFINED_MM)),
+])
+def test_a_centre_the_refiner_could_not_read_is_weighted_as_a_centroid(refiner, expected) -> None:
+    # The axis's σ follows how each of its two centres was found, not only whether the tracker has a refiner.
+    ev, trk = _first_axis(refiner())
+    assert (trk._cross["entry"].centre_sigma_mm, trk._cross["tip"].centre_sigma_mm) == expected
+    rms = float(np.sqrt(0.5 * (expected[0] ** 2 + expected[1] ** 2)))
+    assert ev.axis.centre_sigma_mm == pytest.approx(rms)
+    s_img, _ = trk._axis_sigmas_rad(ev.axis)
+    assert s_img == pytest.approx(np.sqrt(expected[0] ** 2 + expected[1] ** 2) / ev.axis.baseline_mm)
+    # An explicit σ applies to every centre however it was found.
+    ev, trk = _first_axis(refiner(), TrackerConfig(cross_section_sigma_mm=0.5))
+    assert ev.axis.centre_sigma_mm == pytest.approx(0.5)
 
 
 def test_the_axis_trusts_refined_centres_more_than_centroids() -> None:

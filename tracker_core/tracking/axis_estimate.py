@@ -33,6 +33,9 @@ class CrossSectionObservation:
     score: float | None
     acquired_at: float
     """Acquisition time stamp of the frame (seconds, the caller's clock)."""
+    centre_sigma_mm: float | None = None
+    """1-σ error of ``centre_patient`` in the slice's plane (mm), if the caller knows it (the tracker: the centre
+    refiner's crossing, or the mask's centroid where the refiner could not read the slice)."""
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,9 @@ class AxisEstimate:
     """Unit, entry centre → tip centre."""
     acquired_at: float
     """The later of the two frames' time stamps."""
+    centre_sigma_mm: float | None = None
+    """RMS of the two centres' 1-σ errors (mm) when both are known, so that the direction's σ is
+    √2·``centre_sigma_mm`` / ``baseline_mm``; None otherwise."""
 
     @property
     def baseline_mm(self) -> float:
@@ -69,5 +75,8 @@ def axis_from_cross_sections(entry: CrossSectionObservation, tip: CrossSectionOb
     if L < min_baseline_mm:
         raise LocalizationError(f"cross-section centres only {L:.2f} mm apart (< {min_baseline_mm} mm): "
                                 "no axis")
+    sig = None
+    if entry.centre_sigma_mm is not None and tip.centre_sigma_mm is not None:
+        sig = float(np.sqrt(0.5 * (entry.centre_sigma_mm**2 + tip.centre_sigma_mm**2)))
     return AxisEstimate(entry.centre_patient.copy(), tip.centre_patient.copy(), d / L,
-                        max(entry.acquired_at, tip.acquired_at))
+                        max(entry.acquired_at, tip.acquired_at), sig)

@@ -597,11 +597,12 @@ class ThreeSliceTracker:
             self._retry(purpose)
             return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         det, centre = hit
+        refined = False
         if self.centre_refiner is not None and prob is not None:
-            centre = self._refine_centre(centre, img, prob, T, needle)
+            centre, refined = self._refine_centre(centre, img, prob, T, needle)
         n, _ = _plane_of(T)
         self._cross[purpose] = CrossSectionObservation(purpose, centre, n, int(np.count_nonzero(det.mask)),
-                                                       float(det.score), t)
+                                                       float(det.score), t, self._centre_sigma_of(refined))
         e, tp = self._cross.get("entry"), self._cross.get("tip")
         if e is None or tp is None or abs(e.acquired_at - tp.acquired_at) > self.config.max_pair_age_s:
             return None
@@ -650,11 +651,20 @@ class ThreeSliceTracker:
             return float(self.config.cross_section_sigma_mm)
         return CENTRE_SIGMA_REFINED_MM if self.centre_refiner is not None else CENTRE_SIGMA_CENTROID_MM
 
+    def _centre_sigma_of(self, refined: bool) -> float:
+        """σ of one cross-section centre: ``TrackerConfig.cross_section_sigma_mm`` if set, else the centre
+        refiner's where it read the slice and the centroid's where it did not (or there is no refiner)."""
+        if self.config.cross_section_sigma_mm is not None:
+            return float(self.config.cross_section_sigma_mm)
+        return CENTRE_SIGMA_REFINED_MM if refined else CENTRE_SIGMA_CENTROID_MM
+
     def _axis_sigmas_rad(self, ax: AxisEstimate) -> tuple[float, float | None]:
-        """σ of a cross-section axis's direction from the image, √2·σ_centre / baseline, and the prior's σ it
-        is fused with (None: no fusion, no prior or ``prior_direction_sigma_deg`` ≤ 0), radians."""
+        """σ of a cross-section axis's direction from the image, √2·σ_centre / baseline (σ_centre the axis's own,
+        from how each of its two centres was found, else :attr:`centre_sigma_mm`), and the prior's σ it is fused
+        with (None: no fusion, no prior or ``prior_direction_sigma_deg`` ≤ 0), radians."""
         c = self.config
-        s_img = float(np.sqrt(2.0) * self.centre_sigma_mm / max(ax.baseline_mm, 1e-6))
+        sc = self.centre_sigma_mm if ax.centre_sigma_mm is None else float(ax.centre_sigma_mm)
+        s_img = float(np.sqrt(2.0) * sc / max(ax.baseline_mm, 1e-6))
         if self._prior is None or c.prior_direction_sigma_deg <= 0:
             return s_img, None
         return s_img, float(np.radians(c.prior_direction_sigma_deg))
@@ -683,7 +693,7 @@ class ThreeSliceTracker:
         d = d / float(np.linalg.norm(d))
         mid = 0.5 * (ax.entry_centre_patient + ax.tip_centre_patient)
         half = 0.5 * ax.baseline_mm
-        return AxisEstimate(mid - half * d, mid + half * d, d, ax.acquired_at)
+        return AxisEstimate(mid - half * d, mid + half * d, d, ax.acquired_at, ax.centre_sigma_mm)
 
     def _locate(self, img: NDArray[np.generic], T: FloatArray) -> tuple[NeedleEstimate | None, str]:
         needle = self.predicted_needle()
@@ -716,10 +726,10 @@ class ThreeSliceTracker:
         return est, ""
 
     def _refine_centre(self, centroid: FloatArray, img: NDArray[np.generic], prob: NDArray[np.floating],
-                       T: FloatArray, needle: NeedleLine) -> FloatArray:
-        """The centre refiner's crossing in place of the mask's centroid (docs/tracking.md, "The axis from the
-        cross-sections"); the centroid, and the failure counted, if the refiner cannot read this slice or puts the
-        crossing off the slice."""
+                       T: FloatArray, needle: NeedleLine) -> tuple[FloatArray, bool]:
+        """(The centre refiner's crossing in place of the mask's centroid (docs/tracking.md, "The axis from the
+        cross-sections"), True); (the centroid, False), and the failure counted, if the refiner cannot read this
+        slice or puts the crossing off the slice."""
         assert self.centre_refiner is not None
         try:
             c = np.asarray(self.centre_refiner.centre_patient(img, prob, T, centroid, needle.direction_patient,
@@ -730,8 +740,8 @@ class ThreeSliceTracker:
         except (ValueError, RuntimeError) as err:
             self.centre_refiner_failures += 1
             self.centre_refiner_last_error = str(err)
-            return centroid
-        return c
+            return centroid, False
+        return c, True
 
     def _refine_tip(self, est: NeedleEstimate, img: NDArray[np.generic], prob: NDArray[np.floating],
                     T: FloatArray) -> NeedleEstimate:
