@@ -191,19 +191,23 @@ class ProcedureConfig:
     and far from the target is inserted one step along its line: only just in tissue, it gives short,
     low-confidence masks and the cross-sections miss it, and holding it still changes nothing (hit-rate box
     seeds 28 and 47 ended after 12 holds at the initial 10 mm). The 12-hold limit still counts across it."""
-    min_retract_depth_mm: float = 38.0
-    """A retraction decided on a needle less deep than this in tissue (by the FK) and more than one insertion step
-    plus twice ``final_approach_margin_mm`` short of the target is deferred: the needle is inserted one step
-    along its line instead, and the decision is taken again on the deeper needle (0: retract wherever the paper's
-    rule says). The axis of a shallow needle is poor (its two cross-sections close together, and after a guide
-    move that lost yaw or pitch steps the cross-section axis still leans on the FK): traced sphere misses
-    re-oriented at 28–33 mm on axes 1–5° off, the joint fit split the miss wrongly between translation and yaw or
-    pitch, and each re-orientation took off only ~40 % of the lateral miss (seed 100009: 11.8, 7.1, 5.2, 2.5 mm),
-    until four retractions had been spent. Deeper, the axis is 0.3–0.9° good (``bench axis-insertion``), and
-    the retraction that follows re-orients once. The deferred step re-references the joint counts as any
-    "continue" does (``min_estimates_to_reref``). 38 mm: the axis-insertion runs' axes were under 1° from 35 mm
-    on, and the traced hit-rate lesions lay 70–85 mm deep. Measured (sixteenth session, docs/benchmarks.md,
-    hit-rate): sphere 99 / 100 (96 before), box 100 / 100, a quarter fewer retractions."""
+    min_retract_depth_mm: float = 0.0
+    """Off by default (0: retract wherever the paper's rule says); 38 mm is the measured setting. A retraction decided
+    on a needle less deep than this in tissue (by the FK) and more than one insertion step plus twice
+    ``final_approach_margin_mm`` short of the target is deferred: the needle is inserted one step along its line
+    instead, and the decision is taken again on the deeper needle. The axis of a shallow needle is poor (its two
+    cross-sections close together, and after a guide move that lost yaw or pitch steps the cross-section axis still
+    leans on the FK): traced sphere misses re-oriented at 28–33 mm on axes 1–5° off, the joint fit split the miss
+    wrongly between translation and yaw or pitch, and each re-orientation took off only ~40 % of the lateral miss (seed
+    100009: 11.8, 7.1, 5.2, 2.5 mm), until four retractions had been spent. Deeper, the axis is 0.3–0.9° good (``bench
+    axis-insertion``), and the retraction that follows re-orients once. The deferred step re-references the joint counts
+    as any "continue" does (``min_estimates_to_reref``). 38 mm: the axis-insertion runs' axes were under 1° from 35 mm
+    on, and the traced hit-rate lesions lay 70–85 mm deep. Measured with 38 (sixteenth session, docs/benchmarks.md,
+    hit-rate): sphere 245 / 250 over five runs against 144 / 150 without it, box 200 / 200, a quarter fewer retractions,
+    but two false successes in those 250 sphere biopsies (none in the 150 without). The one traced (sphere 200051) came
+    from the tip reference, not from the deferral: three estimates of the needle held still at the lesion's edge, all
+    2.5 mm short, re-made the reference, and the tips limited to it then ended the insertion 2.3 mm beyond the lesion's
+    centre. Off until that is fixed."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged

@@ -14,14 +14,18 @@ from console.worker.procedure import ProcedureConfig
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 
+def test_the_deferral_is_off_by_default():
+    assert ProcedureConfig().min_retract_depth_mm == 0.0
+
+
 def test_a_retraction_on_a_shallow_needle_becomes_an_insertion_step_and_is_decided_again_deeper():
     # Six degrees of pitch lost while aligning (12 steps): the needle's line misses from the first estimates on.
     sc = Scenario(seed=0, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
                   faults=(FaultSpec("skip", after_state="planned", params={"joint": "pitch", "steps": 12}),),
                   max_time_s=200.0)
-    rep = run_trial(sc, trace=True).report
+    limit = 38.0  # the measured setting (off by default: ProcedureConfig.min_retract_depth_mm)
+    rep = run_trial(sc, trace=True, procedure_overrides={"min_retract_depth_mm": limit}).report
     trace = rep["trace"]
-    limit = ProcedureConfig().min_retract_depth_mm
     deferred = [i for i, t in enumerate(trace)
                 if t["kind"] == "correction" and t["reason"].startswith("retraction deferred")]
     assert deferred, [t for t in trace if t["kind"] == "correction"]
