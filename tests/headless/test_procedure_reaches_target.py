@@ -45,9 +45,12 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     # With the shipped segmenter the tracker places the tips with the learned tip refiner.
     sources = {r["tip_offset_source"] for r in records if r["event"] == "NeedleEstimate"}
     assert "refiner" in sources and sources <= {"refiner", "table"}
-    # A tip offset from the table means the tip refiner could not read that slice: each such failure is reported.
+    # A tip offset from the table means the tip refiner could not read that slice: each such failure is reported
+    # (the count also holds slices whose estimate was not published). The centre refiner's count is carried
+    # too; what it counts is tested in tests/tracking (a refiner made to fail).
     table = sum(1 for r in records if r["event"] == "NeedleEstimate" and r["tip_offset_source"] == "table")
-    assert rep["n_tip_refiner_failures"] >= table and rep["n_centre_refiner_failures"] >= 0
+    assert rep["n_tip_refiner_failures"] >= table
+    assert isinstance(rep["n_centre_refiner_failures"], int)
     # No steering on an estimate seen in a plane planned from the kinematics alone (after a guide move, before the
     # cross-sections' axis): the correction after each of the first max_prior_plane_holds in a row is a hold.
     # Nor on another interim estimate (a full update under way, its cross-sections still to come): the first
