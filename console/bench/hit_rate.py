@@ -11,7 +11,8 @@ A drawn lesion whose plan is refused (the target needs more of the insertion's t
 ``refused_at_planning`` and the next seed is drawn, until ``trials`` biopsies ran (at most ``3 × trials`` draws).
 Options: ``trials=N`` (per lesion kind, default 50; ``--quick`` 3), ``kinds=box,sphere``, ``centre_sigma_mm=S``
 (``ProcedureConfig.centre_sigma_mm``; default the tracker's choice: 0.3 mm with the centre refiner, 0.7 with
-centroids; the summary records None then).
+centroids; the summary records None then), ``min_retract_depth_mm=D`` (``ProcedureConfig.min_retract_depth_mm``,
+the retraction deferral; default the configuration's; the summary records the value used).
 Every closed-loop trial that did not hit keeps its ``trace`` (console/bench/trial_trace.py: each estimate's
 error against the simulator's real needle, the skipped steps not yet corrected, each correction and state), so
 that a miss can be explained without re-running it: the run's timing, and so its skips, is not repeatable.
@@ -24,6 +25,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from console.worker.procedure import ProcedureConfig
+
 from .procedure_runs import extra_options, randomised_scenario, run_trial
 
 
@@ -31,11 +34,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     opts = extra_options(args)
     n = int(opts.get("trials", 3 if args.quick else 50))
     kinds = opts.get("kinds", "box,sphere").split(",")
-    overrides = {"centre_sigma_mm": float(opts["centre_sigma_mm"])} if "centre_sigma_mm" in opts else None
+    overrides: dict[str, Any] = {key: float(opts[key])
+                                 for key in ("centre_sigma_mm", "min_retract_depth_mm") if key in opts}
     trials: list[dict[str, Any]] = []
     refusals: list[dict[str, Any]] = []
     # None: the tracker's choice (0.3 mm with the centre refiner, 0.7 with centroids; ProcedureConfig.centre_sigma_mm)
-    summary: dict[str, Any] = {"centre_sigma_mm": overrides["centre_sigma_mm"] if overrides else None}
+    summary: dict[str, Any] = {
+        "centre_sigma_mm": overrides.get("centre_sigma_mm"),
+        "min_retract_depth_mm": overrides.get("min_retract_depth_mm", ProcedureConfig().min_retract_depth_mm)}
     for kind in kinds:
         hits = {True: 0, False: 0}
         false_claims = {True: 0, False: 0}
@@ -49,7 +55,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             pair: list[tuple[bool, dict[str, Any]]] = []
             for closed in (False, True):
                 sc = randomised_scenario(seed, lesion_kind=kind, closed_loop=closed)
-                rep = run_trial(sc, procedure_overrides=overrides, trace=closed).report
+                rep = run_trial(sc, procedure_overrides=overrides or None, trace=closed).report
                 if rep.get("refused_at_planning"):
                     refused.append({"lesion": kind, "seed": seed, "closed_loop": closed,
                                     "target_patient_mm": list(sc.target), "outcome": rep["outcome"]})
