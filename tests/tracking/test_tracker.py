@@ -501,7 +501,11 @@ def _referenced_then(world: World, *, retract_mm: float, lost_mm: float, steps_m
         return NeedlePrior(p.entry_patient, p.direction_patient, ins, inserted_mm=ins)
 
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    for _ in range(3):
+    for k in range(3):  # three positions 2 mm apart (looks at one still needle are one vote)
+        if k:
+            ins += 2.0
+            world.depth += 2.0
+            trk.update_prior(prior())
         assert _track_to_estimate(trk, world).estimate.tip_source == "image"
     ins -= retract_mm
     world.depth -= retract_mm - lost_mm
@@ -514,6 +518,42 @@ def _referenced_then(world: World, *, retract_mm: float, lost_mm: float, steps_m
         trk.update_prior(prior())
         out.append(_track_to_estimate(trk, world))
     return out
+
+
+def test_looks_at_one_still_position_are_one_vote_in_the_tip_reference() -> None:
+    # Three positions 2 mm apart make the reference (the FK right); then, held still at a fourth, three looks that
+    # all lie short of the prediction (here: the needle did not take the last 1.5 mm; in sphere 200051 the mask at
+    # the lesion's edge, 2.5 mm). Counted as three tips they would re-make the reference on their own.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
+    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, axis_in_plane_fusion=False)
+    p = _fk_prior(world, 1.0, 1.0)
+    ins = world.depth
+
+    def prior() -> NeedlePrior:
+        return NeedlePrior(p.entry_patient, p.direction_patient, ins, inserted_mm=ins)
+
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    for k in range(3):
+        if k:
+            ins += 2.0
+            world.depth += 2.0
+            trk.update_prior(prior())
+        assert _track_to_estimate(trk, world).estimate.tip_source == "image"
+    ref = trk._reference_positions()
+    assert ref is not None and len(ref) == 3
+    before = float(np.median(ref))
+    ins += 1.5  # commanded, not done
+    trk.update_prior(prior())
+    for _ in range(3):
+        assert _track_to_estimate(trk, world).estimate.tip_source == "image"  # within the short band: taken
+    ref = trk._reference_positions()
+    assert ref is not None
+    assert float(np.median(ref)) == pytest.approx(before, abs=0.5)  # not moved by the one position
+    # One look at a still needle, or three, never make a reference by themselves.
+    trk2 = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    for _ in range(3):
+        _track_to_estimate(trk2, world)
+    assert trk2._reference_positions() is None
 
 
 def test_tips_beyond_the_reference_after_a_retraction_that_lost_steps_are_believed_once_they_advance() -> None:
@@ -554,18 +594,23 @@ def test_a_tip_far_short_of_the_odometer_is_limited_and_a_persistent_consistent_
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=4)
     cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, max_kinematic_tips=3)
     ins = 30.0
+    lost = 0.0
 
     def prior() -> NeedlePrior:
         p = _fk_prior(world, 1.0, 1.0)
-        return NeedlePrior(p.entry_patient, p.direction_patient, world.depth + 10.0 * (ins > 30.0),
-                           inserted_mm=ins)
+        return NeedlePrior(p.entry_patient, p.direction_patient, world.depth + lost, inserted_mm=ins)
 
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    for _ in range(3):
+    for k in range(3):  # three positions 2 mm apart make the reference
+        if k:
+            ins += 2.0
+            world.depth += 2.0
+            trk.update_prior(prior())
         assert _track_to_estimate(trk, world).estimate.tip_source == "image"
     # 10 mm commanded, but the needle did not move (say the insertion rack lost its grip): the image keeps
     # showing the old tip, 10 mm short of the odometer's prediction.
     ins += 10.0
+    lost = 10.0
     trk.update_prior(prior())
     sources = [_track_to_estimate(trk, world).estimate.tip_source for _ in range(4)]
     # Limited while it could be a partial view, then believed: the same tip, seen again and again.

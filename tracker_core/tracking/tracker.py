@@ -789,11 +789,9 @@ class ThreeSliceTracker:
             return est, ("image", 0.0)
         a = est.axis_patient
         beyond_fk = float((est.tip_patient - self._fk_tip(pr)) @ a)
-        refs = self._tip_refs[-c.tip_reference_window:]
-        offsets = np.array([r[0] for r in refs])
-        agreeing = offsets[np.abs(offsets - float(np.median(offsets))) <= c.tip_reference_agreement_mm] \
-            if len(refs) >= c.tip_reference_count else offsets[:0]
-        if len(agreeing) < c.tip_reference_count:
+        refs = self._tip_refs
+        agreeing = self._reference_positions()
+        if agreeing is None:
             # No consistent reference yet (each new image tip may make one): only a tip far beyond the FK tip
             # itself is limited.
             lim = c.tip_overshoot_unreferenced_mm
@@ -819,6 +817,34 @@ class ThreeSliceTracker:
         if self._advanced_with_insertion(beyond_fk, float(pr.inserted_mm)):
             return est, ("advanced", beyond_fk)
         return self._tip_moved_back(est, beyond), ("limited_high", beyond_fk)
+
+    def _reference_positions(self) -> NDArray[np.float64] | None:
+        """The offsets from the FK tip that make the tip reference (its prediction is their median), or None
+        while there is none. The accepted image tips count one vote per still position (the median of the
+        tips taken there; a position is an odometer reading, within 0.1 mm), over the latest
+        ``tip_reference_window`` positions; the reference is the positions within ``tip_reference_agreement_mm``
+        of their median, if they are at least two and hold at least ``tip_reference_count`` tips. Repeated looks
+        at a needle held still share its error (the same tissue at the tip, the same planes): counted as
+        independent tips, three looks at the lesion's edge, all 2.5 mm short, once re-made the reference on their
+        own, and the tips inside the lesion, limited to it, ended the insertion 2.3 mm beyond the target
+        (hit-rate sphere 200051, sixteenth session)."""
+        c = self.config
+        groups: list[tuple[float, list[float]]] = []
+        for off, ins in self._tip_refs:
+            if groups and abs(ins - groups[-1][0]) <= 0.1:
+                groups[-1][1].append(off)
+            else:
+                groups.append((ins, [off]))
+        groups = groups[-c.tip_reference_window:]
+        if not groups:
+            return None
+        med = np.array([float(np.median(g)) for _, g in groups])
+        n = np.array([len(g) for _, g in groups])
+        ok = np.abs(med - float(np.median(med))) <= c.tip_reference_agreement_mm
+        if int(np.count_nonzero(ok)) < 2 or int(n[ok].sum()) < c.tip_reference_count:
+            return None
+        out: NDArray[np.float64] = med[ok]
+        return out
 
     def _advanced_with_insertion(self, beyond_fk_mm: float, inserted_mm: float) -> bool:
         """Whether this tip, ``beyond_fk_mm`` beyond the FK tip at odometer reading ``inserted_mm``, ends a run of
@@ -870,7 +896,7 @@ class ThreeSliceTracker:
         if pr is not None and pr.inserted_mm is not None:
             off = float((est.tip_patient - self._fk_tip(pr)) @ est.axis_patient)
             self._tip_refs.append((off, float(pr.inserted_mm)))
-            del self._tip_refs[:-max(1, self.config.tip_reference_window)]
+            del self._tip_refs[:-max(1, 8 * self.config.tip_reference_window)]  # positions, several looks each
 
     def _is_whole(self, est: NeedleEstimate) -> tuple[bool, str]:
         c = self.config
