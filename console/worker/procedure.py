@@ -191,6 +191,12 @@ class ProcedureConfig:
     and far from the target is inserted one step along its line: only just in tissue, it gives short,
     low-confidence masks and the cross-sections miss it, and holding it still changes nothing (hit-rate box
     seeds 28 and 47 ended after 12 holds at the initial 10 mm). The 12-hold limit still counts across it."""
+    misses_before_advance: int = 6
+    """After every this many slices in a row without the needle (0: never) the same step as after holds, on the same
+    conditions (shallow, far from the target), and ``max_consecutive_misses`` still counts across it. At the initial
+    10 mm the two cross-sections are 5 mm apart, and a centre that takes something else (skin, a fat lobule) gives
+    an axis far from the prediction, refused, on every update: hit-rate sphere 200026 (sixteenth session) ended
+    after 15 such misses on a needle never moved from 10 mm."""
     min_retract_depth_mm: float = 0.0
     """Off by default (0: retract wherever the paper's rule says); 38 mm is the measured setting. A retraction decided
     on a needle less deep than this in tissue (by the FK) and more than one insertion step plus twice
@@ -620,6 +626,8 @@ class BiopsyProcedure:
             if self._misses >= c.max_consecutive_misses:
                 self._end_safely(ctx, "tracker", f"needle not found in {self._misses} consecutive slices: {out.reason}")
                 return
+            if c.act_on_estimates and c.misses_before_advance > 0 and self._misses % c.misses_before_advance == 0:
+                self._advance_to_be_seen(ctx, f"{self._misses} slices in a row without the needle ({out.reason})")
         elif isinstance(out, AxisEvent):
             self._misses = 0
         elif isinstance(out, EstimateEvent):
@@ -803,7 +811,7 @@ class BiopsyProcedure:
             if self._holds >= c.max_consecutive_holds:
                 self._end_safely(ctx, "tracker", f"{self._holds} consecutive updates unusable: {plan.reason}")
             elif c.holds_before_advance > 0 and self._holds % c.holds_before_advance == 0:
-                self._advance_to_be_seen(ctx, plan.reason)
+                self._advance_to_be_seen(ctx, f"{self._holds} holds in a row ({plan.reason})")
             return
         self._holds = 0
         if ctx.requests_pending():
@@ -906,10 +914,11 @@ class BiopsyProcedure:
                               f"insertion step along its line first ({plan.reason})")
 
     def _advance_to_be_seen(self, ctx: WorkerContext, why: str) -> None:
-        """After ``holds_before_advance`` holds in a row on a needle still shallow (less than
-        ``advance_to_be_seen_max_mm`` in tissue by the FK) and far from the target, insert one step along its
-        line: a needle only just in tissue gives short, low-confidence masks and no cross-section, and holding
-        it still does not change that. Never near the target, never a re-orientation."""
+        """After ``holds_before_advance`` holds, or ``misses_before_advance`` slices without the needle, in a row
+        (``why`` says which) on a needle still shallow (less than ``advance_to_be_seen_max_mm`` in tissue by the FK)
+        and far from the target, insert one step along its line: a needle only just in tissue gives short,
+        low-confidence masks and cross-sections too close together for an axis, and holding it still does not change
+        that. Never near the target, never a re-orientation."""
         c = self.config
         assert self.target_patient is not None
         fk = self._fk_in_tissue()
@@ -920,7 +929,7 @@ class BiopsyProcedure:
         if in_tissue >= c.advance_to_be_seen_max_mm or ahead <= c.insert_step_mm + 2 * c.final_approach_margin_mm:
             return
         ctx.publish(ev.CorrectionApplied(action="continue", q_offset_steps=[], predicted_miss_mm=-1.0,
-                                         detail={"reason": f"{self._holds} holds in a row ({why}) on a needle "
+                                         detail={"reason": f"{why} on a needle "
                                                            f"{in_tissue:.1f} mm in tissue: one insertion step along "
                                                            "its line so that it can be seen",
                                                  "ahead_mm": ahead, "limited": False}))
