@@ -157,6 +157,14 @@ class ProcedureConfig:
     the tracker put at its odometer prediction because the mask ran on into the lesion counts: near the
     lesion that prediction is the better depth; see TrackerConfig.tip_overshoot_mm.)"""
     reach_agreement_mm: float = 1.0
+    bracket_final_approach: bool = True
+    """Once the confirmed tips of still positions since the guide last moved have put the needle more than
+    ``depth_tolerance_mm`` both short of and beyond the target, the depth still to go is taken from all of them
+    through the odometer (the mean of the target depths they imply, ``bracketed_to_go``), not from the current
+    position's alone. Inside a small lesion the tip estimate's error along the needle depends on where the tip
+    is: in sphere seed 100012 (sixteenth session) it was 1.5–1.9 mm short at one position and 0.5 mm deep at one
+    1.5–2 mm further, so each position's own confirmed tip sent the needle to the other until the pull-backs
+    were spent, with the real tip inside the lesion throughout."""
     insertion_reserve_mm: float = 5.0
     """Travel of the insertion joint a plan must leave unused, so that the correction loop can insert further
     than planned: about what the hit-rate runs needed beyond the plan (skipped insertion steps, 2 % of 100 mm,
@@ -240,6 +248,17 @@ def axis_sigma_rad(length_mm: float | FloatArray, *, centre_sigma_mm: float, ins
     return np.asarray(np.maximum(np.radians(floor_deg), np.arctan(np.sqrt(2.0) * centre_sigma_mm / baseline)))
 
 
+def bracketed_to_go(positions: list[tuple[float, float]], at_mm: float, tolerance_mm: float) -> float | None:
+    """Depth still to go (mm) at odometer reading ``at_mm`` from the confirmed tips of several still positions,
+    ``positions`` as (odometer reading (mm), confirmed depth to go there (mm)): the mean of the target depths
+    they imply (reading + to go) less ``at_mm``; None unless they bracket the target (one more than
+    ``tolerance_mm`` short of it and one more than that beyond). The odometer over the final approach's short
+    moves is good to a few tenths of a millimetre; each position's tip error is its own."""
+    if not (any(g > tolerance_mm for _, g in positions) and any(g < -tolerance_mm for _, g in positions)):
+        return None
+    return float(np.mean([r + g for r, g in positions])) - float(at_mm)
+
+
 @dataclass
 class _Links:
     scanner: AccessIClient
@@ -274,6 +293,9 @@ class BiopsyProcedure:
         self._window: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
         #: Tips (patient mm) of the needle since it last moved: what the final approach acts on.
         self._still_tips: list[FloatArray] = []
+        #: Confirmed tips of the still positions of the final approach since the guide last moved, as (odometer
+        #: reading (mm), depth to go (mm)): ``ProcedureConfig.bracket_final_approach``.
+        self._final_positions: list[tuple[float, float]] = []
         self._final_looks = 0
         self.n_pullbacks = 0
         #: Sum of the insertions this console commanded (mm): advances each windowed tip to "now".
@@ -842,10 +864,19 @@ class BiopsyProcedure:
                     del self._window[:-min(len(self._window), len(self._still_tips))]
                 return  # hold still and image again
             confirmed, lateral = tip
+            how = f"{len(self._still_tips)} estimates of the needle held still"
+            if c.bracket_final_approach:
+                at = self._inserted_mm
+                self._final_positions = [p for p in self._final_positions if abs(p[0] - at) > 0.1]
+                self._final_positions.append((at, confirmed))
+                both = bracketed_to_go(self._final_positions, at, c.depth_tolerance_mm)
+                if both is not None:
+                    how += (f", with the confirmed tips of {len(self._final_positions)} positions on both sides of "
+                            f"the target (here {confirmed:+.2f} mm)")
+                    confirmed = both
             if abs(confirmed) <= c.depth_tolerance_mm:
                 self._reached(ctx, f"tip at the target (lateral miss {lateral:.2f} mm <= "
-                                   f"{c.target_tolerance_mm} mm, {confirmed:+.2f} mm to go on "
-                                   f"{len(self._still_tips)} estimates of the needle held still)")
+                                   f"{c.target_tolerance_mm} mm, {confirmed:+.2f} mm to go on {how})")
                 return
             if confirmed > 0:
                 self._advance(ctx, min(c.insert_step_mm, confirmed), confirmed)
@@ -1043,6 +1074,7 @@ class BiopsyProcedure:
         self._interim_holds = 0
         if guide_moved:
             self._prior_plane_holds = 0
+            self._final_positions = []
         self._final_looks = 0
         if self.tracker is not None:
             self.tracker.update_prior(self._prior(), guide_moved=guide_moved)
