@@ -205,23 +205,21 @@ class ProcedureConfig:
     10 mm the two cross-sections are 5 mm apart, and a centre that takes something else (skin, a fat lobule) gives
     an axis far from the prediction, refused, on every update: hit-rate sphere 200026 (sixteenth session) ended
     after 15 such misses on a needle never moved from 10 mm."""
-    min_retract_depth_mm: float = 0.0
-    """Off by default (0: retract wherever the paper's rule says); 38 mm is the measured setting. A retraction decided
-    on a needle less deep than this in tissue (by the FK) and more than one insertion step plus twice
-    ``final_approach_margin_mm`` short of the target is deferred: the needle is inserted one step along its line
-    instead, and the decision is taken again on the deeper needle. The axis of a shallow needle is poor (its two
-    cross-sections close together, and after a guide move that lost yaw or pitch steps the cross-section axis still
-    leans on the FK): traced sphere misses re-oriented at 28–33 mm on axes 1–5° off, the joint fit split the miss
-    wrongly between translation and yaw or pitch, and each re-orientation took off only ~40 % of the lateral miss (seed
-    100009: 11.8, 7.1, 5.2, 2.5 mm), until four retractions had been spent. Deeper, the axis is 0.3–0.9° good (``bench
-    axis-insertion``), and the retraction that follows re-orients once. The deferred step re-references the joint counts
-    as any "continue" does (``min_estimates_to_reref``). 38 mm: the axis-insertion runs' axes were under 1° from 35 mm
-    on, and the traced hit-rate lesions lay 70–85 mm deep. Measured with 38 (sixteenth session, docs/benchmarks.md,
-    hit-rate): sphere 245 / 250 over five runs against 144 / 150 without it, box 200 / 200, a quarter fewer retractions,
-    but two false successes in those 250 sphere biopsies (none in the 150 without). The one traced (sphere 200051) came
-    from the tip reference, not from the deferral: three estimates of the needle held still at the lesion's edge, all
-    2.5 mm short, re-made the reference, and the tips limited to it then ended the insertion 2.3 mm beyond the lesion's
-    centre. Off until that is fixed."""
+    min_retract_depth_mm: float = 38.0
+    """0: retract wherever the paper's rule says. A retraction decided on a needle less deep than this in tissue (by the
+    FK) and more than one insertion step plus twice ``final_approach_margin_mm`` short of the target is deferred: the
+    needle is inserted one step along its line instead, and the decision is taken again on the deeper needle. The axis
+    of a shallow needle is poor (its two cross-sections close together, and after a guide move that lost yaw or pitch
+    steps the cross-section axis still leans on the FK): traced sphere misses re-oriented at 28–33 mm on axes 1–5° off,
+    the joint fit split the miss wrongly between translation and yaw or pitch, and each re-orientation took off only
+    ~40 % of the lateral miss (seed 100009: 11.8, 7.1, 5.2, 2.5 mm), until four retractions had been spent. Deeper, the
+    axis is 0.3–0.9° good (``bench axis-insertion``), and the retraction that follows re-orients on that better axis.
+    The deferred step re-references the joint counts as any "continue" does (``min_estimates_to_reref``). 38 mm: the
+    axis-insertion runs' axes were under 1° from 35 mm on, and the traced hit-rate lesions lay 70–85 mm deep. Measured
+    (docs/benchmarks.md, hit-rate): sixteenth session, sphere 245 / 250 over five runs against 144 / 150 without it, but
+    two false successes in those 250 (none in the 150 without), so it was left off; the one traced came from the tip
+    reference (three looks at one still needle re-made it), which now counts one vote per still position
+    (``TrackerConfig.tip_reference_count``); seventeenth session, with that, on by default."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged

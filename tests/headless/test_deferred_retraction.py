@@ -14,8 +14,8 @@ from console.worker.procedure import ProcedureConfig
 pytestmark = [pytest.mark.timeout(300), pytest.mark.slow]
 
 
-def test_the_deferral_is_off_by_default():
-    assert ProcedureConfig().min_retract_depth_mm == 0.0
+def test_the_deferral_is_on_by_default_at_the_measured_depth():
+    assert ProcedureConfig().min_retract_depth_mm == 38.0
 
 
 def test_a_retraction_on_a_shallow_needle_becomes_an_insertion_step_and_is_decided_again_deeper():
@@ -23,7 +23,7 @@ def test_a_retraction_on_a_shallow_needle_becomes_an_insertion_step_and_is_decid
     sc = Scenario(seed=0, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
                   faults=(FaultSpec("skip", after_state="planned", params={"joint": "pitch", "steps": 12}),),
                   max_time_s=200.0)
-    limit = 38.0  # the measured setting (off by default: ProcedureConfig.min_retract_depth_mm)
+    limit = 38.0  # the measured setting, the default (ProcedureConfig.min_retract_depth_mm)
     rep = run_trial(sc, trace=True, procedure_overrides={"min_retract_depth_mm": limit}).report
     trace = rep["trace"]
     deferred = [i for i, t in enumerate(trace)

@@ -205,8 +205,13 @@ class TrackerConfig:
     kinematic_tip_confidence: float = 0.8
     max_kinematic_tips: int = 3
     tip_reference_count: int = 3
+    """The tip reference (docs/tracking.md, "The tip against the insertion odometer") needs at least this many
+    accepted image tips, over at least two still positions that agree: one vote per position, the median of its
+    tips (``_reference_positions``), so that looks at one still needle, which share its error, cannot make it."""
     tip_reference_window: int = 5
+    """The reference is made from the latest this many still positions (odometer readings within 0.1 mm)."""
     tip_reference_agreement_mm: float = 1.5
+    """Positions whose votes lie within this of the votes' median agree; the reference is their median."""
     min_confidence: float = 0.3
     """An estimate below this confidence is reported as a miss (with the estimate as ``partial``)."""
     plane_match_mm: float = 0.5
