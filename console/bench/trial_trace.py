@@ -16,7 +16,7 @@ from console.worker import events as ev
 
 class TrialTrace:
     """Subscribe to a procedure's events (``run_procedure(on_event=...)``); ``records`` holds, in order, one
-    compact dict per needle estimate, correction and state change.
+    compact dict per needle estimate, correction, final-approach decision and state change.
 
     An estimate's record: ``tip_err_mm`` (estimate to the real tip), ``tip_along_mm`` (the estimate's depth
     beyond the real tip along the real needle: + too deep), ``axis_err_deg``, ``true_ahead_mm`` (the real
@@ -37,6 +37,11 @@ class TrialTrace:
                                  "predicted_miss_mm": round(float(e.predicted_miss_mm), 2),
                                  "offset_steps": list(e.q_offset_steps),
                                  "reason": str(e.detail.get("reason", ""))[:300]})
+        elif isinstance(e, ev.FinalApproach):
+            self.records.append({"kind": "final", "decision": e.decision,
+                                 "to_go_mm": None if e.to_go_mm is None else round(float(e.to_go_mm), 2),
+                                 "lateral_mm": None if e.lateral_mm is None else round(float(e.lateral_mm), 2),
+                                 "reason": e.reason[:300]})
         elif isinstance(e, ev.StateChanged):
             self.records.append({"kind": "state", "state": str(e.new), "reason": str(e.reason)[:300]})
 

@@ -82,6 +82,8 @@ def _describe(e: ev.Event) -> tuple[str, str]:
             "info" if e.reachable else "warn")
     if isinstance(e, ev.CorrectionApplied):
         return f"correction: {e.action} (predicted miss {e.predicted_miss_mm:.1f} mm)", "info"
+    if isinstance(e, ev.FinalApproach):
+        return f"final approach: {e.decision} ({e.reason})", "info"
     if isinstance(e, ev.ProcedureEnded):
         return f"procedure ended: {e.outcome}", "info"
     if isinstance(e, ev.VolumeReady):

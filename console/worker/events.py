@@ -189,6 +189,22 @@ class CorrectionApplied(Event):
 
 
 @dataclass(frozen=True, kw_only=True)
+class FinalApproach(Event):
+    """A decision of the final approach (the tip within one insertion step of the target), taken on the tips of
+    the needle held still since its last motion."""
+
+    decision: str
+    """``look again`` (the tip not confirmed, or beside the target: the needle stays still), ``step`` (short of
+    the target: insert), ``step beside`` (short of it, the tips beside it but the still needle's line within the
+    tolerance: insert), ``reached``, ``pull back`` (beyond it: retract the overshoot along the line)."""
+    to_go_mm: float | None = None
+    """Insertion still to go by the confirmed tips (negative: beyond the target); None when not confirmed."""
+    lateral_mm: float | None = None
+    """Lateral miss of the confirmed tips (mm); None when not confirmed."""
+    reason: str = ""
+
+
+@dataclass(frozen=True, kw_only=True)
 class ProcedureEnded(Event):
     outcome: str
     summary: dict[str, Any] = field(default_factory=dict)

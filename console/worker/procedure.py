@@ -848,14 +848,41 @@ class BiopsyProcedure:
                 self._advance(ctx, c.insert_step_mm, ahead)
                 return
             tip = self._confirmed_tip()
+
+            def decided(decision: str, reason: str, to_go_mm: float | None = None) -> None:
+                ctx.publish(ev.FinalApproach(
+                    decision=decision, to_go_mm=(None if tip is None else tip[0]) if to_go_mm is None else to_go_mm,
+                    lateral_mm=None if tip is None else tip[1], reason=reason))
+
+            if (tip is not None and tip[1] > c.target_tolerance_mm and tip[0] > c.depth_tolerance_mm
+                    and len(self._window) <= len(self._still_tips)):
+                # Short of the target, its still tips beside it, but the line of the still needle alone passes
+                # within the tolerance widened by its axis uncertainty over the distance to go (this plan): step on
+                # towards the target, where that widening vanishes and the tip's lateral miss decides (reached, or
+                # the plan retracts). Holding would stall: sphere seed 45 stopped 6.3 mm short, the still tips 1.6
+                # mm beside the target (their error 1.1 mm), the line 1.5 mm within 1.66 mm, the real line 0.56 mm.
+                confirmed, lateral = tip
+                step = min(c.insert_step_mm, confirmed)
+                decided("step beside", f"the still tips {lateral:.2f} mm beside the target, over "
+                                       f"{c.target_tolerance_mm} mm, but their line passes {plan.miss_mm:.2f} mm, "
+                                       f"within its tolerance: {step:.2f} mm on, {confirmed:.2f} mm to go")
+                self._advance(ctx, step, confirmed)
+                return
             if tip is None or tip[1] > c.target_tolerance_mm:
                 self._final_looks += 1
+                n_still, need = len(self._still_tips[-5:]), c.min_estimates_to_reach
+                if tip is not None:
+                    why = f"{tip[1]:.1f} mm beside the target while the averaged line passes {plan.miss_mm:.1f} mm"
+                elif n_still >= need:
+                    why = f"not confirmed by {need} agreeing estimates"
+                else:
+                    why = f"not yet confirmed ({n_still} of the {need} estimates needed)"
                 if self._final_looks > c.max_final_looks:
-                    why = (f"not confirmed by {c.min_estimates_to_reach} agreeing estimates" if tip is None else
-                           f"{tip[1]:.1f} mm beside the target while the averaged line passes {plan.miss_mm:.1f} mm")
                     self._end_safely(ctx, "tracker", f"tip near the target {why} in {self._final_looks - 1} "
                                                      "estimates of the needle held still")
                     return
+                decided("look again", f"tip {why}: the needle stays still "
+                                      f"(look {self._final_looks} of {c.max_final_looks})")
                 if tip is not None:
                     # The still needle's tips miss where the line averaged since the guide moved does not: decide
                     # on the still needle alone (the next plan retracts and re-orients if it misses).
@@ -873,17 +900,23 @@ class BiopsyProcedure:
                             f"the target (here {confirmed:+.2f} mm)")
                     confirmed = both
             if abs(confirmed) <= c.depth_tolerance_mm:
-                self._reached(ctx, f"tip at the target (lateral miss {lateral:.2f} mm <= "
-                                   f"{c.target_tolerance_mm} mm, {confirmed:+.2f} mm to go on {how})")
+                why = (f"tip at the target (lateral miss {lateral:.2f} mm <= {c.target_tolerance_mm} mm, "
+                       f"{confirmed:+.2f} mm to go on {how})")
+                decided("reached", why, confirmed)
+                self._reached(ctx, why)
                 return
             if confirmed > 0:
-                self._advance(ctx, min(c.insert_step_mm, confirmed), confirmed)
+                step = min(c.insert_step_mm, confirmed)
+                decided("step", f"{confirmed:.2f} mm to go on {how}: {step:.2f} mm on", confirmed)
+                self._advance(ctx, step, confirmed)
                 return
             self.n_pullbacks += 1
             if self.n_pullbacks > c.max_pullbacks:
                 self._end_safely(ctx, "tracker", f"tip still {-confirmed:.1f} mm beyond the target after "
                                                  f"{c.max_pullbacks} pull-backs")
                 return
+            decided("pull back", f"tip {-confirmed:.2f} mm beyond the target on {how}: pulled back along the line "
+                                 f"(pull-back {self.n_pullbacks} of {c.max_pullbacks})", confirmed)
             self._move_needle(ctx, confirmed)  # pull back the overshoot along the line
             return
         # replan / retract: bounded re-orientation (and retraction) from the planner.

@@ -93,3 +93,6 @@ def test_no_advance_on_misses_when_switched_off(tmp_path):
     t0 = next(i for i, r in enumerate(records) if r["event"] == "StateChanged" and r["new"].lower() == "tracking")
     at_start = [r["q_steps"] for r in records[:t0] if r["event"] == "JointState"][-1]  # after the 10 mm insertion
     assert all(r["q_steps"] == at_start for r in records[t0:] if r["event"] == "JointState")
+    # The controller's own counts at the end (not only the joint states logged, of which there may be none once
+    # tracking starts): no joint moved after the initial insertion.
+    assert rep["truth_q_believed_steps"] == at_start, (rep["truth_q_believed_steps"], at_start)

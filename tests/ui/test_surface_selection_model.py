@@ -81,6 +81,7 @@ def test_model_keeps_latest_frame_per_group_and_history() -> None:
     m.on_event(ev.NeedleEstimate(entry_patient=[0, 0, 0], tip_patient=[0, 0, 10], axis_patient=[0, 0, 1],
                                  confidence=0.9, movement="advancing", tip_to_target_mm=12.0, processing_ms=5.0))
     m.on_event(ev.RequestRefused(request="Plan", reason="choose a target first"))
+    m.on_event(ev.FinalApproach(decision="look again", reason="tip not yet confirmed (1 of the 3 estimates needed)"))
     # A refined-only update: group 0 carries the refined plane, so the frame lands in the refined view (2)
     # and the entry view keeps nothing from it.
     m.on_event(ev.FrameReceived(group=0, acquired_at_s=9, received_at_s=9.1, T_patient_pixel=np.eye(4).tolist(),
@@ -91,6 +92,9 @@ def test_model_keeps_latest_frame_per_group_and_history() -> None:
     assert 0 not in s.frames and int(s.frames[2].image[0, 0]) == 9
     assert s.history_tip_to_target_mm == (12.0,)
     assert any("Plan refused" in line.text and line.level == "warn" for line in s.log)
+    # The final approach's decisions reach the operator's log with their reason.
+    assert any(line.text == "final approach: look again (tip not yet confirmed (1 of the 3 estimates needed))"
+               for line in s.log)
     notices = m.take_notices()
     assert len(notices) == 1 and m.take_notices() == []
     assert kinematic_needle(s) is None

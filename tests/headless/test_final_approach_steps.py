@@ -1,0 +1,112 @@
+"""The final approach, headless over the real links: each decision is logged, a still needle whose tips lie
+beside the target but whose line passes within its tolerance steps on instead of stalling, and confirmed tips on
+both sides of the target bracket the depth still to go."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import pytest
+
+from console.bench.procedure_runs import run_trial
+from console.scenario import Scenario
+from console.worker import read_log
+from console.worker.procedure import ProcedureConfig
+from robot_link.kinematics import SerialNeedleRobot
+
+pytestmark = [pytest.mark.timeout(400), pytest.mark.slow]
+
+TOL = 0.3
+DECISIONS = {"look again", "step", "step beside", "reached", "pull back"}
+
+
+def _fast(seed: int, **kw: Any) -> Scenario:
+    return Scenario(seed=seed, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
+                    max_time_s=300.0, **kw)
+
+
+def _insertion_after(records: list[dict[str, Any]], i: int) -> tuple[int, int]:
+    """The insertion joint's count before record ``i`` and once the motion that follows it has ended."""
+    before = [r["q_steps"][-1] for r in records[:i] if r["event"] == "JointState"][-1]
+    after = next(r["q_steps"][-1] for r in records[i:] if r["event"] == "JointState" and not r["moving"])
+    return before, after
+
+
+def _check_end(rep: dict[str, Any], records: list[dict[str, Any]]) -> None:
+    """A decided end: reached with the real tip in the lesion, or stopped safely with the reason."""
+    if rep["reached_target"]:
+        assert rep["truth_tip_in_lesion"], rep
+    else:
+        assert rep["outcome"].startswith("aborted: ") and rep["robot_state_at_end"] in ("STOP", "EMERGENCY"), rep
+    assert records[-1]["event"] == "ProcedureEnded" and records[-1]["outcome"] == rep["outcome"]
+
+
+def test_tips_beside_the_target_with_the_line_within_tolerance_step_on_and_end_decided(tmp_path):
+    """A target tolerance of 0.3 mm, about what the estimates resolve, and a line tolerance widened by at least
+    4° of axis uncertainty over the distance to go: the still tips often lie a little beside the target while
+    the line of the still needle passes within its tolerance. Before, the needle held
+    still there until the looks ran out, short of the target (hit-rate sphere seed 45 stopped 6.3 mm short).
+    Now, its line judged on the still needle alone, it steps on by the depth still to go (at most one insertion
+    step), towards the target, where the tips' lateral miss decides: reached, or the plan retracts. Whatever the
+    end, it is a decided one. (A run whose tips happen to fall within 0.3 mm, or whose line misses, never needs the
+    step: the next seed is tried, at most three.)"""
+    cfg = ProcedureConfig()
+    step_mm = SerialNeedleRobot.from_file().joints[-1].step
+    seen = []
+    for seed in range(3):
+        log = tmp_path / f"proc{seed}.jsonl"
+        rep = run_trial(_fast(seed, target_tolerance_mm=TOL), log_path=log,
+                        procedure_overrides={"axis_sigma_deg": 4.0}).report
+        records = read_log(log)
+        _check_end(rep, records)
+        final = [(i, r) for i, r in enumerate(records) if r["event"] == "FinalApproach"]
+        assert {r["decision"] for _, r in final} <= DECISIONS
+        seen.append([(r["decision"], r["reason"]) for _, r in final])
+        beside = [(i, r) for i, r in final if r["decision"] == "step beside"]
+        for i, r in beside:
+            # Confirmed short of the target and beside it: the record says by how much, the step is what is
+            # left to go (at most one insertion step), and the needle moved forward by it.
+            assert r["lateral_mm"] > TOL and r["to_go_mm"] > cfg.depth_tolerance_mm, r
+            # Taken on the needle held still since its last motion: at least the estimates a confirmation needs,
+            # and nothing but looks decided since then.
+            still_since = max(k for k in range(i) if records[k]["event"] == "JointState")
+            assert sum(1 for k in range(still_since, i) if records[k]["event"] == "NeedleEstimate") \
+                >= cfg.min_estimates_to_reach
+            assert all(p["decision"] == "look again" for k, p in final if still_since < k < i)
+            before, after = _insertion_after(records, i)
+            want = min(cfg.insert_step_mm, r["to_go_mm"])
+            assert abs((after - before) * step_mm - want) <= step_mm, (before, after, want)
+        if beside:
+            return
+    pytest.fail(f"no step beside the target in three runs: {seen}")
+
+
+def test_confirmed_tips_on_both_sides_of_the_target_bracket_the_depth_to_go(tmp_path):
+    """A depth tolerance of 0.1 mm makes the approach step and pull back across the target. Once confirmed
+    positions lie on both sides of it, the depth still to go comes from all of them through the odometer
+    (``bracket_final_approach``), and the decision says so. A claimed success is a real one. (A run whose first
+    confirmed tip happens to fall within 0.1 mm never crosses the target: the next seed is tried, at most
+    three.)"""
+    seen = []
+    for seed in range(3):
+        log = tmp_path / f"proc{seed}.jsonl"
+        rep = run_trial(_fast(seed), log_path=log, procedure_overrides={"depth_tolerance_mm": 0.1}).report
+        records = read_log(log)
+        _check_end(rep, records)
+        final = [r for r in records if r["event"] == "FinalApproach"]
+        assert {r["decision"] for r in final} <= DECISIONS
+        seen.append([(r["decision"], r["reason"]) for r in final])
+        confirmed = [r for r in final if r["decision"] in ("step", "reached", "pull back")]
+        bracketed = [r for r in confirmed if "on both sides of the target" in r["reason"]]
+        if not bracketed:
+            continue
+        # A bracket needs positions confirmed more than the depth tolerance short of and beyond the target: among
+        # those confirmed before it (each record's own depth to go) and its own position ("here").
+        first = bracketed[0]
+        here = re.search(r"\(here ([+-][0-9.]+) mm\)", first["reason"])
+        assert here, first["reason"]
+        depths = [r["to_go_mm"] for r in confirmed if r["seq"] < first["seq"]] + [float(here.group(1))]
+        assert min(depths) < -0.1 and max(depths) > 0.1, depths
+        return
+    pytest.fail(f"no bracketed decision in three runs: {seen}")
