@@ -177,6 +177,12 @@ class ProcedureConfig:
     """Within ``insert_step_mm`` plus this of the target, every step waits for the confirmed tip above."""
     max_final_looks: int = 15
     """Estimates at one still position without a confirmed tip before the procedure ends safely."""
+    reach_at_travel_end: bool = True
+    """At the end of the insertion's travel (by the controller's counts) the needle can go no deeper: a confirmed
+    tip short of the target counts as reached when it lies within ``target_tolerance_mm`` of the target in 3D
+    (its depth to go and lateral miss together), instead of ending the procedure as out of travel. The depth
+    tolerance decides only while the needle can still be inserted. Off: the procedure ends safely there, saying by
+    how much the target lies beyond the travel."""
     max_pullbacks: int = 3
     """A needle confirmed beyond the target by more than ``depth_tolerance_mm`` is pulled back along its line
     by the overshoot (no re-orientation); this many times, then ABORTED."""
@@ -786,13 +792,17 @@ class BiopsyProcedure:
         if js is None:
             raise RobotError("no JOINT_STATE from the controller")
         j = self.robot_model.joints[-1]
-        room = (int(self.robot_model.max_steps[-1]) - int(js.q[-1])) * j.step
+        room = self._insertion_room_mm(js)
         if room < j.step / 2:
             self._end_safely(ctx, "robot", f"the target lies {to_go_mm:.1f} mm beyond the insertion's travel "
                                            f"(at its limit of {self.robot_model.max_steps[-1] * j.step:.0f} mm by "
                                            "the controller's counts)")
             return
         self._move_needle(ctx, min(step_mm, room))
+
+    def _insertion_room_mm(self, js: JointState) -> float:
+        """Insertion travel left by the controller's counts (mm)."""
+        return float((int(self.robot_model.max_steps[-1]) - int(js.q[-1])) * self.robot_model.joints[-1].step)
 
     def _confirmed_tip(self) -> tuple[float, float] | None:
         """(insertion still to go (mm, negative: beyond the target), lateral miss (mm)) of the tip, from the
@@ -907,6 +917,19 @@ class BiopsyProcedure:
                 return
             if confirmed > 0:
                 step = min(c.insert_step_mm, confirmed)
+                js = self._need_links().robot.joint_state
+                off = float(np.hypot(confirmed, lateral))
+                if (c.reach_at_travel_end and js is not None
+                        and self._insertion_room_mm(js) < self.robot_model.joints[-1].step / 2
+                        and off <= c.target_tolerance_mm):
+                    # The needle can go no deeper and its confirmed tip lies within the operator's tolerance of the
+                    # target (3D): sample here rather than end short (sphere 300019: the real tip 1.37 mm from the
+                    # centre of a 5 mm lesion, the estimate 0.9 mm short, the insertion at 100 mm by the counts).
+                    why = (f"tip at the end of the insertion's travel, {confirmed:.2f} mm short of the target and "
+                           f"{lateral:.2f} mm beside it: {off:.2f} mm from it <= {c.target_tolerance_mm} mm on {how}")
+                    decided("reached", why, confirmed)
+                    self._reached(ctx, why)
+                    return
                 decided("step", f"{confirmed:.2f} mm to go on {how}: {step:.2f} mm on", confirmed)
                 self._advance(ctx, step, confirmed)
                 return

@@ -1,16 +1,18 @@
 """The final approach, headless over the real links: each decision is logged, a still needle whose tips lie
-beside the target but whose line passes within its tolerance steps on instead of stalling, and confirmed tips on
-both sides of the target bracket the depth still to go."""
+beside the target but whose line passes within its tolerance steps on instead of stalling, confirmed tips on
+both sides of the target bracket the depth still to go, and at the end of the insertion's travel a tip within
+the tolerance is taken as reached."""
 
 from __future__ import annotations
 
 import re
 from typing import Any
 
+import numpy as np
 import pytest
 
 from console.bench.procedure_runs import run_trial
-from console.scenario import Scenario
+from console.scenario import FaultSpec, LesionSpec, Scenario
 from console.worker import read_log
 from console.worker.procedure import ProcedureConfig
 from robot_link.kinematics import SerialNeedleRobot
@@ -110,3 +112,40 @@ def test_confirmed_tips_on_both_sides_of_the_target_bracket_the_depth_to_go(tmp_
         assert min(depths) < -0.1 and max(depths) > 0.1, depths
         return
     pytest.fail(f"no bracketed decision in three runs: {seen}")
+
+
+def _at_travel_end(tmp_path: Any, lost_steps: int) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """A box lesion (23 × 14 × 7 mm) whose centre is planned at the full 100 mm of the insertion (no reserve
+    kept), and the insertion's steppers losing ``lost_steps`` steps after the alignment: by the controller's
+    counts the needle reaches the end of its travel that many steps short of the target."""
+    sc = Scenario(seed=5, lesion=LesionSpec(kind="box", center_patient_mm=(20.2, -18.7, 1.0)), target_tolerance_mm=3.0,
+                  step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0, max_time_s=300.0,
+                  faults=(FaultSpec("skip", after_state="aligned",
+                                    params={"joint": "insertion", "steps": lost_steps}),))
+    log = tmp_path / f"proc{lost_steps}.jsonl"
+    rep = run_trial(sc, log_path=log, procedure_overrides={"insertion_reserve_mm": 0.0}).report
+    records = read_log(log)
+    _check_end(rep, records)
+    robot = SerialNeedleRobot.from_file()
+    assert rep["truth_q_believed_steps"][-1] == int(robot.max_steps[-1]), rep  # at the end of the travel
+    assert rep["truth_q_real_steps"][-1] == int(robot.max_steps[-1]) - lost_steps, rep
+    return rep, records
+
+
+def test_at_the_end_of_the_insertion_travel_a_tip_within_tolerance_is_reached(tmp_path):
+    """2 mm short at the end of the travel (by more than the depth tolerance), within the 3 mm tolerance of the
+    target in 3D: reached there (``reach_at_travel_end``), the real tip in the lesion; it ended as out of travel
+    before."""
+    rep, records = _at_travel_end(tmp_path, 8)
+    assert rep["reached_target"] and rep["truth_tip_in_lesion"], rep
+    (last,) = [r for r in records if r["event"] == "FinalApproach"][-1:]
+    assert last["decision"] == "reached" and "end of the insertion's travel" in last["reason"], last
+    assert 0.75 < last["to_go_mm"] and float(np.hypot(last["to_go_mm"], last["lateral_mm"])) <= 3.0, last
+
+
+def test_at_the_end_of_the_insertion_travel_a_tip_beyond_tolerance_ends_safely(tmp_path):
+    """4 mm short at the end of the travel, beyond the 3 mm tolerance: not reached; the procedure ends safely,
+    saying by how much the target lies beyond the travel."""
+    rep, _ = _at_travel_end(tmp_path, 16)
+    assert not rep["reached_target"], rep
+    assert "beyond the insertion's travel" in rep["outcome"], rep
