@@ -16,6 +16,11 @@ the retraction deferral; default the configuration's; the summary records the va
 Every closed-loop trial that did not hit keeps its ``trace`` (console/bench/trial_trace.py: each estimate's
 error against the simulator's real needle, the skipped steps not yet corrected, each correction and state), so
 that a miss can be explained without re-running it: the run's timing, and so its skips, is not repeatable.
+Every closed-loop trial also records what its final approach decided (``final_decisions``: the count of each
+``FinalApproach`` decision; ``final_bracketed``; ``final_reason``, the last decision's), and the summary counts
+per lesion kind the closed-loop trials that stepped on beside the target, were bracketed, or were reached at the
+end of the insertion's travel (``{kind}_closed_loop_trials_step_beside`` / ``_bracketed`` /
+``_reached_at_travel_end``).
 """
 
 from __future__ import annotations
@@ -28,6 +33,18 @@ from tqdm import tqdm
 from console.worker.procedure import ProcedureConfig
 
 from .procedure_runs import extra_options, randomised_scenario, run_trial
+
+
+def _final_approach(trace: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the final approach of a closed-loop trial decided (its ``FinalApproach`` events): how often each
+    decision, whether any was bracketed, and the last decision's reason (for a hit, the rule that reached)."""
+    final = [t for t in trace if t["kind"] == "final"]
+    counts: dict[str, int] = {}
+    for t in final:
+        counts[t["decision"]] = counts.get(t["decision"], 0) + 1
+    return {"final_decisions": counts,
+            "final_bracketed": any("on both sides of the target" in t["reason"] for t in final),
+            "final_reason": final[-1]["reason"] if final else ""}
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -78,6 +95,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "n_refiner_failures": [rep["n_tip_refiner_failures"],
                                                       rep["n_centre_refiner_failures"]],
                                "procedure_time_s": rep["procedure_time_s"],
+                               **(_final_approach(rep["trace"]) if closed else {}),
                                **({"trace": rep["trace"]} if closed and not hit else {})})
             done += 1
             bar.update()
@@ -86,6 +104,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             raise RuntimeError(f"hit-rate {kind}: only {done} of {3 * n} drawn lesions could be planned "
                                f"({len(refused)} refused at planning: {refused[-1]['outcome'] if refused else ''})")
         summary[f"{kind}_refused_at_planning"] = len(refused)
+        closed_trials = [t for t in trials if t["lesion"] == kind and t["closed_loop"]]
+        for key, counted in (("step_beside", lambda t: t["final_decisions"].get("step beside", 0) > 0),
+                             ("bracketed", lambda t: t["final_bracketed"]),
+                             ("reached_at_travel_end", lambda t: "end of the insertion's travel" in t["final_reason"])):
+            summary[f"{kind}_closed_loop_trials_{key}"] = sum(1 for t in closed_trials if counted(t))
         refusals.extend(refused)
         summary[f"{kind}_closed_loop_hit_rate"] = hits[True] / n
         summary[f"{kind}_open_loop_hit_rate"] = hits[False] / n
