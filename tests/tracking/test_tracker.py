@@ -487,36 +487,50 @@ def test_a_dark_structure_fixed_in_the_tissue_ahead_of_an_advancing_needle_is_no
     assert max(_tip_error_at(e, world, 1.5 * (len(evs) - 1 - k)) for k, e in enumerate(evs)) < 1.5
 
 
+class _Odometer:
+    """A tracker on the threshold segmenter whose prior follows an insertion odometer ``ins`` (mm), the FK right
+    at the start: :meth:`move` commands an insertion and the needle in ``world`` takes ``real_mm`` of it."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        self.cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, axis_in_plane_fusion=False)
+        self._p = _fk_prior(world, 1.0, 1.0)
+        self.ins = world.depth
+        self.trk = ThreeSliceTracker(ThresholdSegmenter(), self.cfg, tip_offset=ZERO, prior=self.prior())
+
+    def prior(self) -> NeedlePrior:
+        return NeedlePrior(self._p.entry_patient, self._p.direction_patient, self.ins, inserted_mm=self.ins)
+
+    def move(self, commanded_mm: float, real_mm: float | None = None) -> None:
+        self.ins += commanded_mm
+        self.world.depth += commanded_mm if real_mm is None else real_mm
+        self.trk.update_prior(self.prior())
+
+    def reference(self) -> None:
+        """Three image tips at three positions 2 mm apart (looks at one still needle are one vote) make the
+        tip reference."""
+        for k in range(3):
+            if k:
+                self.move(2.0)
+            assert _track_to_estimate(self.trk, self.world).estimate.tip_source == "image"
+
+
 def _referenced_then(world: World, *, retract_mm: float, lost_mm: float, steps_mm: list[float],
                      blob_ahead_mm: float | None = None) -> list[EstimateEvent]:
     """Three image tips with the FK right make the reference; then the needle is retracted ``retract_mm`` by
     the odometer, of which ``lost_mm`` the insertion joint skipped (the needle stays that much deeper than the FK
     says), and imaged once after each insertion in ``steps_mm`` (0: held still). ``blob_ahead_mm``: a dark
     structure fixed in the tissue that far beyond the tip at the first estimate after the retraction."""
-    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, axis_in_plane_fusion=False)
-    p = _fk_prior(world, 1.0, 1.0)
-    ins = world.depth
-
-    def prior() -> NeedlePrior:
-        return NeedlePrior(p.entry_patient, p.direction_patient, ins, inserted_mm=ins)
-
-    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    for k in range(3):  # three positions 2 mm apart (looks at one still needle are one vote)
-        if k:
-            ins += 2.0
-            world.depth += 2.0
-            trk.update_prior(prior())
-        assert _track_to_estimate(trk, world).estimate.tip_source == "image"
-    ins -= retract_mm
+    od = _Odometer(world)
+    od.reference()
+    od.ins -= retract_mm
     world.depth -= retract_mm - lost_mm
     if blob_ahead_mm is not None:
         world.blobs = ((world.tip + blob_ahead_mm * world.direction, 5.0),)
     out = []
     for step in steps_mm:
-        ins += step
-        world.depth += step
-        trk.update_prior(prior())
-        out.append(_track_to_estimate(trk, world))
+        od.move(step)
+        out.append(_track_to_estimate(od.trk, world))
     return out
 
 
@@ -525,32 +539,20 @@ def test_looks_at_one_still_position_are_one_vote_in_the_tip_reference() -> None
     # all lie short of the prediction (here: the needle did not take the last 1.5 mm; in sphere 200051 the mask at
     # the lesion's edge, 2.5 mm). Counted as three tips they would re-make the reference on their own.
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
-    cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, axis_in_plane_fusion=False)
-    p = _fk_prior(world, 1.0, 1.0)
-    ins = world.depth
-
-    def prior() -> NeedlePrior:
-        return NeedlePrior(p.entry_patient, p.direction_patient, ins, inserted_mm=ins)
-
-    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
-    for k in range(3):
-        if k:
-            ins += 2.0
-            world.depth += 2.0
-            trk.update_prior(prior())
-        assert _track_to_estimate(trk, world).estimate.tip_source == "image"
+    od = _Odometer(world)
+    od.reference()
+    trk = od.trk
     ref = trk._reference_positions()
     assert ref is not None and len(ref) == 3
     before = float(np.median(ref))
-    ins += 1.5  # commanded, not done
-    trk.update_prior(prior())
+    od.move(1.5, real_mm=0.0)  # commanded, not done
     for _ in range(3):
         assert _track_to_estimate(trk, world).estimate.tip_source == "image"  # within the short band: taken
     ref = trk._reference_positions()
     assert ref is not None
     assert float(np.median(ref)) == pytest.approx(before, abs=0.5)  # not moved by the one position
     # One look at a still needle, or three, never make a reference by themselves.
-    trk2 = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior())
+    trk2 = ThreeSliceTracker(ThresholdSegmenter(), od.cfg, tip_offset=ZERO, prior=od.prior())
     for _ in range(3):
         _track_to_estimate(trk2, world)
     assert trk2._reference_positions() is None
