@@ -793,7 +793,7 @@ class BiopsyProcedure:
             raise RobotError("no JOINT_STATE from the controller")
         j = self.robot_model.joints[-1]
         room = self._insertion_room_mm(js)
-        if room < j.step / 2:
+        if self._no_travel_left(js):
             self._end_safely(ctx, "robot", f"the target lies {to_go_mm:.1f} mm beyond the insertion's travel "
                                            f"(at its limit of {self.robot_model.max_steps[-1] * j.step:.0f} mm by "
                                            "the controller's counts)")
@@ -803,6 +803,10 @@ class BiopsyProcedure:
     def _insertion_room_mm(self, js: JointState) -> float:
         """Insertion travel left by the controller's counts (mm)."""
         return float((int(self.robot_model.max_steps[-1]) - int(js.q[-1])) * self.robot_model.joints[-1].step)
+
+    def _no_travel_left(self, js: JointState) -> bool:
+        """Whether the insertion is at the end of its travel by the controller's counts (less than half a step left)."""
+        return self._insertion_room_mm(js) < self.robot_model.joints[-1].step / 2
 
     def _confirmed_tip(self) -> tuple[float, float] | None:
         """(insertion still to go (mm, negative: beyond the target), lateral miss (mm)) of the tip, from the
@@ -919,9 +923,8 @@ class BiopsyProcedure:
                 step = min(c.insert_step_mm, confirmed)
                 js = self._need_links().robot.joint_state
                 off = float(np.hypot(confirmed, lateral))
-                if (c.reach_at_travel_end and js is not None
-                        and self._insertion_room_mm(js) < self.robot_model.joints[-1].step / 2
-                        and off <= c.target_tolerance_mm):
+                at_end = js is not None and self._no_travel_left(js)
+                if c.reach_at_travel_end and at_end and off <= c.target_tolerance_mm:
                     # The needle can go no deeper and its confirmed tip lies within the operator's tolerance of the
                     # target (3D): sample here rather than end short (sphere 300019: the real tip 1.37 mm from the
                     # centre of a 5 mm lesion, the estimate 0.9 mm short, the insertion at 100 mm by the counts).
