@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -226,6 +227,14 @@ class ProcedureConfig:
     two false successes in those 250 (none in the 150 without), so it was left off; the one traced came from the tip
     reference (three looks at one still needle re-made it), which now counts one vote per still position
     (``TrackerConfig.tip_reference_count``); seventeenth session, with that, on by default."""
+    redo_lossy_reorientation: bool = True
+    """Right after a re-orientation (no insertion since), when the joint fit finds that it lost steps of a guide
+    joint and the corrected line misses the target by more than ``target_tolerance_mm``, re-orient again in place
+    (from the corrected counts, no retraction; ``max_reorients_in_place`` bounds it) instead of inserting along a
+    line that only the tolerance widened by the axis uncertainty over the depth to go accepts. Sphere 500008
+    (eighteenth session): each re-orientation lost 2 yaw steps, the fit found them, the line (1.3–1.6 mm off, 1.5
+    mm tolerance) passed within the widened tolerance 10 mm short, and near the target it did not: four
+    retractions were spent, the real tip in the lesion throughout."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
@@ -742,11 +751,40 @@ class BiopsyProcedure:
         # and planes), so averaging them does not shrink it by √n.
         sigma = sigma_one
         policy = replace(c.correction, tolerance_mm=c.target_tolerance_mm + ahead * float(np.tan(sigma)))
+        now = time.time()
         plan = plan_correction(self.robot_model, self.T_patient_robot, js.q, obs, self.target_patient,
-                               policy=policy, now_s=time.time())
-        self._act(ctx, plan)
+                               policy=policy, now_s=now)
+        self._act(ctx, self._redo_lossy_reorientation(plan, js.q, obs, policy, now))
         if self.n_updates >= c.max_updates and ctx.state is State.TRACKING:
             self._end_safely(ctx, "tracker", f"target not reached after {self.n_updates} updates")
+
+    def _redo_lossy_reorientation(self, plan: CorrectionPlan, q_steps: Sequence[int], obs: NeedleObservation,
+                                  policy: CorrectionPolicy, now_s: float) -> CorrectionPlan:
+        """The plan, or a re-orientation in place (``redo_lossy_reorientation``): when the needle has not been
+        inserted since the last re-orientation, the joint fit finds that the re-orientation lost steps of a guide
+        joint (its re-reference moves a guide joint's count), and the corrected line misses the target by more
+        than ``target_tolerance_mm`` (the plan continues only because the tolerance is widened by the axis
+        uncertainty over the depth still to go), the re-orientation is done again where the needle is, from the
+        corrected counts, before any insertion."""
+        c = self.config
+        if (not c.redo_lossy_reorientation or plan.decision != "continue" or plan.reref_steps is None
+                or self._reoriented_at_mm is None or self._inserted_mm > self._reoriented_at_mm + 0.5
+                or not np.isfinite(plan.miss_mm) or plan.miss_mm <= c.target_tolerance_mm):
+            return plan
+        names = self.robot_model.joint_names
+        lost = {names[i]: int(plan.reref_steps[i]) - int(q_steps[i]) for i in range(len(q_steps) - 1)
+                if int(plan.reref_steps[i]) != int(q_steps[i])}
+        if not lost:
+            return plan
+        assert self.T_patient_robot is not None and self.target_patient is not None
+        again = plan_correction(self.robot_model, self.T_patient_robot, q_steps, obs, self.target_patient,
+                                policy=replace(policy, tolerance_mm=c.target_tolerance_mm), now_s=now_s)
+        if again.decision != "retract" or again.joints_setpoint is None:
+            return plan
+        steps = ", ".join(f"{k} {v:+d}" for k, v in lost.items())
+        why = (f"the re-orientation lost steps ({steps} steps by the joint fit) and the corrected line misses the "
+               f"target by {plan.miss_mm:.2f} mm > {c.target_tolerance_mm} mm: re-orient again in place")
+        return replace(again, reason=why)
 
     @property
     def centre_sigma_mm(self) -> float:
