@@ -5,7 +5,8 @@ counts steps (``believed``, no encoders); the rack (``real``) follows each step 
 an injected skip, a random loss whose probability rises as the supply pressure falls
 (:meth:`StepperSpec.skip_probability`), or a pressure drop below ``rack_hold_min_kPa`` that disengages
 the rack — it stays put while the count runs on and re-engages a whole number of tooth pitches
-(``2 × cylinders`` steps) behind. Not thread-safe by itself: the controller calls it under its lock.
+(``2 × cylinders`` steps) behind. The rack never leaves the joint's range: a step against its end stop is
+lost (the count runs on), as on the mechanism. Not thread-safe by itself: the controller calls it under its lock.
 """
 
 from __future__ import annotations
@@ -175,6 +176,11 @@ class StepperBank:
                 p = p_skip if (affected or self.drop is None) else self.skip_probability(
                     self.stepper.supply_nominal_kPa)
                 if p > 0.0 and self._rng.random() < p:
+                    j.lost_steps += 1
+                    continue
+                if not j.spec.min_steps <= j.real + d <= j.spec.max_steps:
+                    # The rack is at its mechanical end stop (counts re-referenced too far, or steps lost the
+                    # other way): the piston fires, the rack cannot move, the count runs on.
                     j.lost_steps += 1
                     continue
                 j.real += d

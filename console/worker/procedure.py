@@ -178,6 +178,21 @@ class ProcedureConfig:
     """Within ``insert_step_mm`` plus this of the target, every step waits for the confirmed tip above."""
     max_final_looks: int = 15
     """Estimates at one still position without a confirmed tip before the procedure ends safely."""
+    reref_insertion_at_travel_end: bool = True
+    """At the end of the insertion's travel by the controller's counts, a confirmed tip still beyond the reach rule
+    below: re-reference the insertion joint by the steps the image shows it lost since the guide last moved (the
+    odometer's advance less the tips' advance), then step on. The insertion stepper's losses are otherwise never
+    re-referenced (the joint fit sees the needle's line; the final approach steers by the image tips), and the
+    counts end the travel early by as much: sphere 500015 (eighteenth session) lost 8 insertion steps and ended 2.2
+    mm short as out of travel, the real tip in the lesion. Bounded by ``correction.max_correction_steps`` and
+    ``insertion_reref_max_fraction``; counts re-referenced too far only drive the rack into its end stop."""
+    insertion_reref_min_mm: float = 1.0
+    """Smallest shortfall that re-references the insertion at the travel end: the image's estimate of it carries
+    the tip estimates' error along the needle at two positions (0.5 mm seen with no step lost, in the test that
+    loses them all before the first image)."""
+    insertion_reref_max_fraction: float = 0.1
+    """Largest insertion re-reference at the travel end, as a fraction of the steps commanded since the guide last
+    moved (skipping loses a few per cent of them)."""
     reach_at_travel_end: bool = True
     """At the end of the insertion's travel (by the controller's counts) the needle can go no deeper: a confirmed
     tip short of the target counts as reached when it lies within ``target_tolerance_mm`` of the target in 3D
@@ -306,6 +321,9 @@ class BiopsyProcedure:
         self._window: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
         #: Tips (patient mm) of the needle since it last moved: what the final approach acts on.
         self._still_tips: list[FloatArray] = []
+        #: Image tips (``tip_source == "image"``) since the guide last moved, as (odometer reading (mm), tip): how far
+        #: the needle really advanced against how far it was commanded to (``_insertion_shortfall``).
+        self._depth_marks: list[tuple[float, FloatArray]] = []
         #: Confirmed tips of the still positions of the final approach since the guide last moved, as (odometer
         #: reading (mm), depth to go (mm)): ``ProcedureConfig.bracket_final_approach``.
         self._final_positions: list[tuple[float, float]] = []
@@ -736,6 +754,8 @@ class BiopsyProcedure:
                              np.asarray(est.axis_patient), float(est.confidence), self._inserted_mm))
         del self._window[:-max(1, c.smoothing_window)]
         self._still_tips.append(np.asarray(est.tip_patient))
+        if est.tip_source == "image":
+            self._depth_marks.append((self._inserted_mm, np.asarray(est.tip_patient)))
         entry, tip_s, axis, conf = self._smoothed()
         obs = NeedleObservation(entry, tip_s, axis,
                                 timestamp_s=frame.acquisition_time.timestamp() - c.scanner_clock_offset_s,
@@ -845,6 +865,59 @@ class BiopsyProcedure:
     def _no_travel_left(self, js: JointState) -> bool:
         """Whether the insertion is at the end of its travel by the controller's counts (less than half a step left)."""
         return self._insertion_room_mm(js) < self.robot_model.joints[-1].step / 2
+
+    def _insertion_shortfall(self) -> tuple[float, float] | None:
+        """(How much less the needle advanced than it was commanded to (mm), the commanded advance (mm)) since the
+        first position imaged after the guide last moved: the odometer's advance less the image tips' advance along
+        the averaged axis, the first position's tips against the needle held still now (medians). None without
+        both. Steps lost by the insertion stepper show only here: the joint fit sees the needle's line, and the
+        final approach steers by the image tips, so nothing else needs them until the counts end the travel."""
+        marks, still = self._depth_marks, self._still_tips[-5:]
+        if not marks or len(still) < self.config.min_estimates_to_reach or not self._window:
+            return None
+        _, _, axis, _ = self._smoothed()
+        first_at = marks[0][0]
+        first = [t for at, t in marks if abs(at - first_at) <= 0.1]
+        commanded = self._inserted_mm - first_at
+        seen = float(np.median(np.array(still) @ axis)) - float(np.median(np.array(first) @ axis))
+        return commanded - seen, commanded
+
+    def _rereference_insertion(self, ctx: WorkerContext, js: JointState) -> bool:
+        """At the end of the insertion's travel by the counts, with the target still out of reach: re-reference the
+        insertion joint by the steps it lost since the guide last moved (``_insertion_shortfall``), when that is at
+        least ``insertion_reref_min_mm`` and ``correction.reref_deadband_steps``; at most
+        ``correction.max_correction_steps`` and ``insertion_reref_max_fraction`` of the steps commanded since. The
+        tracker's tip reference moves with the counts. Whether it re-referenced (``reref_insertion_at_travel_end``)."""
+        c = self.config
+        if not c.reref_insertion_at_travel_end:
+            return False
+        got = self._insertion_shortfall()
+        if got is None:
+            return False
+        short_mm, commanded_mm = got
+        step = self.robot_model.joints[-1].step
+        cap = min(c.correction.max_correction_steps, int(c.insertion_reref_max_fraction * commanded_mm / step))
+        n = min(round(short_mm / step), cap)
+        if short_mm < c.insertion_reref_min_mm or n < c.correction.reref_deadband_steps:
+            return False
+        q = [int(v) for v in js.q]
+        q[-1] -= n
+        links = self._need_links()
+        links.robot.rereference(q)
+        # The travel left is read from the counts: wait for a JOINT_STATE that carries the new ones.
+        links.robot.wait_for_joint_state(lambda s: [int(v) for v in s.q] == q, timeout_s=self.config.motion_timeout_s)
+        self.n_corrections += 1
+        if self.tracker is not None:
+            self.tracker.insertion_rereferenced(-n * step)
+        self._depth_marks = [(self._inserted_mm, t) for t in self._still_tips[-5:]]  # counted from here on
+        why = (f"insertion re-referenced at the end of its travel: the needle advanced {short_mm:.2f} mm less than "
+               f"the {commanded_mm:.1f} mm commanded since the guide last moved; counts {n} steps back "
+               f"({n * step:.2f} mm of travel)")
+        ctx.publish(ev.CorrectionApplied(action="reref", q_offset_steps=[0] * (len(q) - 1) + [-n],
+                                         predicted_miss_mm=-1.0,
+                                         detail={"reason": why, "limited": n < round(short_mm / step)}))
+        log.info("insertion re-referenced by %d steps at the end of its travel", -n)
+        return True
 
     def _confirmed_tip(self) -> tuple[float, float] | None:
         """(insertion still to go (mm, negative: beyond the target), lateral miss (mm)) of the tip, from the
@@ -962,6 +1035,9 @@ class BiopsyProcedure:
                 js = self._need_links().robot.joint_state
                 off = float(np.hypot(confirmed, lateral))
                 at_end = js is not None and self._no_travel_left(js)
+                if at_end and js is not None and off > c.target_tolerance_mm and self._rereference_insertion(ctx, js):
+                    js = self._need_links().robot.joint_state
+                    at_end = js is not None and self._no_travel_left(js)
                 if c.reach_at_travel_end and at_end and off <= c.target_tolerance_mm:
                     # The needle can go no deeper and its confirmed tip lies within the operator's tolerance of the
                     # target (3D): sample here rather than end short (sphere 300019: the real tip 1.37 mm from the
@@ -1170,6 +1246,7 @@ class BiopsyProcedure:
         if guide_moved:
             self._prior_plane_holds = 0
             self._final_positions = []
+            self._depth_marks = []
         self._final_looks = 0
         if self.tracker is not None:
             self.tracker.update_prior(self._prior(), guide_moved=guide_moved)

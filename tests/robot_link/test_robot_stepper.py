@@ -107,3 +107,20 @@ def test_rates_must_be_positive() -> None:
     with pytest.raises(ValueError, match="step rates"):
         bank(rate=0.0)
     assert np.isfinite(bank().supply_kPa(0.0))
+
+
+def test_the_rack_stops_at_the_end_of_its_range_while_the_count_runs_on() -> None:
+    b = bank()
+    ins = len(CFG.joints) - 1
+    top = CFG.joints[ins].max_steps
+    # Counts re-referenced 6 steps below the rack (the controller believes it has travel left that it has not).
+    b.set_setpoints([0, 0, 0, 0, 0, top - 4])
+    run(b, 20.0)
+    assert b.real[ins] == b.believed[ins] == top - 4
+    b.rereference([0, 0, 0, 0, 0, top - 10])
+    b.set_setpoints([0, 0, 0, 0, 0, top])
+    run(b, 1.0)
+    assert b.believed[ins] == top and b.real[ins] == top  # 4 steps to the stop, then 6 fired against it
+    b.set_setpoints([0, 0, 0, 0, 0, top - 2])
+    run(b, 1.0)
+    assert b.real[ins] == top - 2  # back off the stop: the rack follows again

@@ -496,10 +496,13 @@ class _Odometer:
         self.cfg = TrackerConfig(full_every=0, reestimate_baseline_gain=100.0, axis_in_plane_fusion=False)
         self._p = _fk_prior(world, 1.0, 1.0)
         self.ins = world.depth
+        #: What the joint counts add to the odometer's depth (an insertion re-reference moves the counts only).
+        self.counts_mm = 0.0
         self.trk = ThreeSliceTracker(ThresholdSegmenter(), self.cfg, tip_offset=ZERO, prior=self.prior())
 
     def prior(self) -> NeedlePrior:
-        return NeedlePrior(self._p.entry_patient, self._p.direction_patient, self.ins, inserted_mm=self.ins)
+        return NeedlePrior(self._p.entry_patient, self._p.direction_patient, self.ins + self.counts_mm,
+                           inserted_mm=self.ins)
 
     def move(self, commanded_mm: float, real_mm: float | None = None) -> None:
         self.ins += commanded_mm
@@ -556,6 +559,38 @@ def test_looks_at_one_still_position_are_one_vote_in_the_tip_reference() -> None
     for _ in range(3):
         _track_to_estimate(trk2, world)
     assert trk2._reference_positions() is None
+
+
+@pytest.mark.parametrize("told", [True, False])
+def test_an_insertion_re_reference_moves_the_tip_reference_with_the_counts(told: bool) -> None:
+    # The reference made with the FK right; then an insertion of 2.5 mm not done at all, and three more positions:
+    # their tips lie 2.5 mm short of the FK tip (inside the short band: taken) and become the reference. The counts
+    # are then re-referenced 2.5 mm back (the procedure's rule at the end of the travel): the FK tip moves back, the
+    # needle does not. Told, the tracker moves its reference with the counts and the next image tip agrees with it;
+    # not told, that tip lies 2.5 mm beyond the reference (over its 1.5 mm limit) and is put at the prediction.
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
+    od = _Odometer(world)
+    od.reference()
+    od.move(2.5, real_mm=0.0)
+    _track_to_estimate(od.trk, world)
+    for _ in range(3):
+        od.move(2.0)
+        _track_to_estimate(od.trk, world)
+    ref = od.trk._reference_positions()
+    assert ref is not None and float(np.median(ref)) == pytest.approx(-2.5, abs=0.75)
+    od.counts_mm = -2.5
+    if told:
+        od.trk.insertion_rereferenced(-2.5)
+        ref = od.trk._reference_positions()
+        assert ref is not None and float(np.median(ref)) == pytest.approx(0.0, abs=0.75)
+    od.trk.update_prior(od.prior())
+    od.move(2.0)
+    est = _track_to_estimate(od.trk, world).estimate
+    assert est.tip_source == ("image" if told else "kinematics")
+    if told:
+        assert _tip_error_at(_track_to_estimate(od.trk, world), world, 0.0) < 1.5
+    with pytest.raises(TrackerError, match="finite"):
+        od.trk.insertion_rereferenced(float("nan"))
 
 
 def test_tips_beyond_the_reference_after_a_retraction_that_lost_steps_are_believed_once_they_advance() -> None:

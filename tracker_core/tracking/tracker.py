@@ -440,6 +440,17 @@ class ThreeSliceTracker:
             self._end_tip_retreat()
             self._start_cycle("full")
 
+    def insertion_rereferenced(self, delta_mm: float) -> None:
+        """The insertion joint's counts were re-referenced by ``delta_mm`` (negative: the needle is less deep than
+        they said) with no motion: the FK tip moves by that much along the needle while the needle does not, so
+        the tip reference's offsets from the FK tip (the odometer check, :meth:`_limit_tip`) move the other way.
+        Call :meth:`update_prior` with the new FK after it."""
+        d = float(delta_mm)
+        if not np.isfinite(d):
+            raise TrackerError(f"insertion re-reference must be finite, got {delta_mm}")
+        self._tip_refs = [(off - d, ins) for off, ins in self._tip_refs]
+        self._fk_limited_tips = [(off - d, ins) for off, ins in self._fk_limited_tips]
+
     # ------------------------------------------------------------------ prediction and planning
     def predicted_needle(self) -> NeedleLine:
         """Best current guess of the physical needle: the latest estimate advanced by the FK's motion
