@@ -127,6 +127,8 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
         "n_updates": s["n_updates"],
         "n_corrections": s["n_corrections"],
         "n_retractions": s["n_retractions"],
+        "n_reorients_redone": s["n_reorients_redone"],
+        "n_insertion_rerefs": s["n_insertion_rerefs"],
         "n_tip_retreats": s["n_tip_retreats"],
         "n_kinematic_tips": s["n_kinematic_tips"],
         "n_tip_refiner_failures": s["n_tip_refiner_failures"],

@@ -20,7 +20,9 @@ Every closed-loop trial also records what its final approach decided (``final_de
 ``FinalApproach`` decision; ``final_bracketed``; ``final_reason``, the last decision's), and the summary counts
 per lesion kind the closed-loop trials that stepped on beside the target, were bracketed, or were reached at the
 end of the insertion's travel (``{kind}_closed_loop_trials_step_beside`` / ``_bracketed`` /
-``_reached_at_travel_end``).
+``_reached_at_travel_end``), and those that re-oriented again in place after a re-orientation that lost steps or
+re-referenced the insertion at the end of its travel (``_reorientation_redone`` / ``_insertion_rereferenced``; per
+trial ``n_reorients_redone`` / ``n_insertion_rerefs``).
 """
 
 from __future__ import annotations
@@ -91,6 +93,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "final_tip_error_mm": rep.get("final_tip_error_mm"),
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
                                "n_retractions": rep["n_retractions"], "n_tip_retreats": rep["n_tip_retreats"],
+                               "n_reorients_redone": rep["n_reorients_redone"],
+                               "n_insertion_rerefs": rep["n_insertion_rerefs"],
                                "n_kinematic_tips": rep["n_kinematic_tips"],
                                "n_refiner_failures": [rep["n_tip_refiner_failures"],
                                                       rep["n_centre_refiner_failures"]],
@@ -107,7 +111,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         closed_trials = [t for t in trials if t["lesion"] == kind and t["closed_loop"]]
         for key, counted in (("step_beside", lambda t: t["final_decisions"].get("step beside", 0) > 0),
                              ("bracketed", lambda t: t["final_bracketed"]),
-                             ("reached_at_travel_end", lambda t: "end of the insertion's travel" in t["final_reason"])):
+                             ("reached_at_travel_end", lambda t: "end of the insertion's travel" in t["final_reason"]),
+                             ("reorientation_redone", lambda t: t["n_reorients_redone"] > 0),
+                             ("insertion_rereferenced", lambda t: t["n_insertion_rerefs"] > 0)):
             summary[f"{kind}_closed_loop_trials_{key}"] = sum(1 for t in closed_trials if counted(t))
         refusals.extend(refused)
         summary[f"{kind}_closed_loop_hit_rate"] = hits[True] / n

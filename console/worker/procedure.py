@@ -329,6 +329,10 @@ class BiopsyProcedure:
         self._final_positions: list[tuple[float, float]] = []
         self._final_looks = 0
         self.n_pullbacks = 0
+        #: Re-orientations done again in place because the one before lost steps (redo_lossy_reorientation).
+        self.n_reorients_redone = 0
+        #: Insertion re-references at the end of the travel (reref_insertion_at_travel_end).
+        self.n_insertion_rerefs = 0
         #: Sum of the insertions this console commanded (mm): advances each windowed tip to "now".
         self._inserted_mm = 0.0
         self._reoriented_at_mm: float | None = None
@@ -804,7 +808,7 @@ class BiopsyProcedure:
         steps = ", ".join(f"{k} {v:+d}" for k, v in lost.items())
         why = (f"the re-orientation lost steps ({steps} steps by the joint fit) and the corrected line misses the "
                f"target by {plan.miss_mm:.2f} mm > {c.target_tolerance_mm} mm: re-orient again in place")
-        return replace(again, reason=why)
+        return replace(again, reason=why, extra={**again.extra, "reorientation_redone": 1.0})
 
     @property
     def centre_sigma_mm(self) -> float:
@@ -907,6 +911,7 @@ class BiopsyProcedure:
         # The travel left is read from the counts: wait for a JOINT_STATE that carries the new ones.
         links.robot.wait_for_joint_state(lambda s: [int(v) for v in s.q] == q, timeout_s=self.config.motion_timeout_s)
         self.n_corrections += 1
+        self.n_insertion_rerefs += 1
         if self.tracker is not None:
             self.tracker.insertion_rereferenced(-n * step)
         self._depth_marks = [(self._inserted_mm, t) for t in self._still_tips[-5:]]  # counted from here on
@@ -1072,6 +1077,7 @@ class BiopsyProcedure:
                 self._end_safely(ctx, "tracker", f"still off target after {self._reorients_in_place - 1} "
                                                  "re-orientations at the same depth")
                 return
+            self.n_reorients_redone += "reorientation_redone" in plan.extra
         elif plan.decision == "retract":
             if self.n_retractions >= c.max_retractions:
                 self._end_safely(ctx, "tracker", f"still off target after {self.n_retractions} retractions")
@@ -1387,7 +1393,8 @@ class BiopsyProcedure:
         le = self.last_estimate
         return {
             "n_updates": self.n_updates, "n_corrections": self.n_corrections, "n_retractions": self.n_retractions,
-            "n_pullbacks": self.n_pullbacks,
+            "n_pullbacks": self.n_pullbacks, "n_reorients_redone": self.n_reorients_redone,
+            "n_insertion_rerefs": self.n_insertion_rerefs,
             "n_frames_skipped": self.n_frames_skipped,
             "n_tip_retreats": 0 if self.tracker is None else self.tracker.tip_retreats_total,
             "n_kinematic_tips": self.n_kinematic_tips,

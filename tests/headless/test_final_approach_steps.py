@@ -151,7 +151,7 @@ def test_at_the_end_of_the_insertion_travel_a_tip_beyond_tolerance_ends_safely(t
     """4 mm short at the end of the travel, beyond the 3 mm tolerance: not reached; the procedure ends safely,
     saying by how much the target lies beyond the travel."""
     rep, _ = _at_travel_end(tmp_path, 16)
-    assert not rep["reached_target"], rep
+    assert not rep["reached_target"] and rep["n_insertion_rerefs"] == 0, rep  # nothing lost while imaged
     assert "beyond the insertion's travel" in rep["outcome"], rep
 
 
@@ -164,7 +164,7 @@ def test_insertion_steps_lost_while_tracked_are_re_referenced_at_the_end_of_the_
     assert rep["reached_target"] and rep["truth_tip_in_lesion"], rep
     rerefs = [r for r in records if r["event"] == "CorrectionApplied"
               and "insertion re-referenced at the end of its travel" in r["detail"].get("reason", "")]
-    assert len(rerefs) == 1, rerefs
+    assert len(rerefs) == 1 and rep["n_insertion_rerefs"] == 1, (rerefs, rep)
     (rr,) = rerefs
     assert rr["q_offset_steps"][-1] == -8 and rr["q_offset_steps"][:-1] == [0] * 5, rr
     shown = float(re.search(r"advanced ([0-9.]+) mm less", rr["detail"]["reason"]).group(1))

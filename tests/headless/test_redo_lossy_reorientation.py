@@ -75,6 +75,7 @@ def test_a_reorientation_that_lost_steps_is_redone_in_place_before_any_insertion
         # In place: not retracted again (that would leave the tip 10 mm further from the target; the guide move
         # itself shifts the real depth to go by a fraction of a millimetre).
         assert abs(nxt["true_ahead_mm"] - between[-1]["true_ahead_mm"]) < 3.0
+        assert rep["n_reorients_redone"] >= 1, rep  # counted in the report
         return
     pytest.fail(f"no re-orientation redone in three runs: {seen}")
 
@@ -84,6 +85,7 @@ def test_switched_off_the_needle_is_inserted_along_the_line_the_reorientation_le
     _check_end(rep)
     trace = rep["trace"]
     assert not [t for t in trace if t["kind"] == "correction" and REDO in t["reason"]]
+    assert rep["n_reorients_redone"] == 0, rep
     first, after = _after_first_reorientation(trace)
     # The first decision acted on after the re-orientation inserts (its line within the widened tolerance).
     assert after and after[0]["action"] in ("continue", "reref"), after[:2]
