@@ -184,8 +184,9 @@ class ProcedureConfig:
     odometer's advance less the tips' advance), then step on. The insertion stepper's losses are otherwise never
     re-referenced (the joint fit sees the needle's line; the final approach steers by the image tips), and the
     counts end the travel early by as much: sphere 500015 (eighteenth session) lost 8 insertion steps and ended 2.2
-    mm short as out of travel, the real tip in the lesion. Bounded by ``correction.max_correction_steps`` and
-    ``insertion_reref_max_fraction``; counts re-referenced too far only drive the rack into its end stop."""
+    mm short as out of travel, the real tip in the lesion. Bounded by ``insertion_reref_max_fraction`` and by
+    ``correction.max_correction_steps`` over the whole procedure; counts re-referenced too far only drive the rack
+    into its end stop."""
     insertion_reref_min_mm: float = 1.0
     """Smallest shortfall that re-references the insertion at the travel end: the image's estimate of it carries
     the tip estimates' error along the needle at two positions (0.5 mm seen with no step lost, in the test that
@@ -333,6 +334,7 @@ class BiopsyProcedure:
         self.n_reorients_redone = 0
         #: Insertion re-references at the end of the travel (reref_insertion_at_travel_end).
         self.n_insertion_rerefs = 0
+        self._insertion_reref_steps = 0
         #: Sum of the insertions this console commanded (mm): advances each windowed tip to "now".
         self._inserted_mm = 0.0
         self._reoriented_at_mm: float | None = None
@@ -890,8 +892,9 @@ class BiopsyProcedure:
         """At the end of the insertion's travel by the counts, with the target still out of reach: re-reference the
         insertion joint by the steps it lost since the guide last moved (``_insertion_shortfall``), when that is at
         least ``insertion_reref_min_mm`` and ``correction.reref_deadband_steps``; at most
-        ``correction.max_correction_steps`` and ``insertion_reref_max_fraction`` of the steps commanded since. The
-        tracker's tip reference moves with the counts. Whether it re-referenced (``reref_insertion_at_travel_end``)."""
+        ``insertion_reref_max_fraction`` of the steps commanded since, and ``correction.max_correction_steps`` over
+        the whole procedure. The tracker's tip reference moves with the counts. Whether it re-referenced
+        (``reref_insertion_at_travel_end``)."""
         c = self.config
         if not c.reref_insertion_at_travel_end:
             return False
@@ -900,7 +903,10 @@ class BiopsyProcedure:
             return False
         short_mm, commanded_mm = got
         step = self.robot_model.joints[-1].step
-        cap = min(c.correction.max_correction_steps, int(c.insertion_reref_max_fraction * commanded_mm / step))
+        # Over the whole procedure at most max_correction_steps: a tip estimate biased short at a rack already at its
+        # end stop would otherwise re-reference it again after every step that could not move it.
+        cap = min(c.correction.max_correction_steps - self._insertion_reref_steps,
+                  int(c.insertion_reref_max_fraction * commanded_mm / step))
         n = min(round(short_mm / step), cap)
         if short_mm < c.insertion_reref_min_mm or n < c.correction.reref_deadband_steps:
             return False
@@ -912,6 +918,7 @@ class BiopsyProcedure:
         links.robot.wait_for_joint_state(lambda s: [int(v) for v in s.q] == q, timeout_s=self.config.motion_timeout_s)
         self.n_corrections += 1
         self.n_insertion_rerefs += 1
+        self._insertion_reref_steps += n
         if self.tracker is not None:
             self.tracker.insertion_rereferenced(-n * step)
         self._depth_marks = [(self._inserted_mm, t) for t in self._still_tips[-5:]]  # counted from here on

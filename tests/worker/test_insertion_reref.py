@@ -1,0 +1,123 @@
+"""The insertion re-reference at the end of the travel (ProcedureConfig.reref_insertion_at_travel_end), on the real
+robot client against the simulated controller on loopback: its estimate of the steps lost, its bounds, and the
+whole procedure's cap (a tip estimate biased short at a rack already at its end stop must not re-reference the
+counts again after every step that could not move it)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from console.worker import events as ev
+from console.worker.procedure import BiopsyProcedure, ProcedureConfig, _Links
+from console.worker.states import State
+from robot_link import RobotClient, SimController, SimControllerConfig
+
+AXIS = np.array([0.0, 0.6, 0.8])
+ENTRY = np.array([10.0, -20.0, 5.0])
+
+
+class _Context:
+    """The worker's side of a procedure step: the state, and the events it publishes (recorded)."""
+
+    def __init__(self) -> None:
+        self.events: list[ev.Event] = []
+        self.state = State.TRACKING
+
+    def set_state(self, new: State, reason: str = "") -> None:
+        self.state = new
+
+    def publish(self, event: ev.Event) -> None:
+        self.events.append(event)
+
+    def requests_pending(self) -> bool:
+        return False
+
+
+@pytest.fixture()
+def client() -> Iterator[RobotClient]:
+    with SimController(SimControllerConfig(port=0, step_rate_loaded_hz=400.0, step_rate_unloaded_hz=400.0)) as ctl, \
+            RobotClient(port=ctl.port, timeout_s=3.0, watchdog_s=1.5) as c:
+        c.wait_for_joint_state(lambda js: True, 2.0)
+        yield c
+
+
+def _procedure(client: RobotClient, **cfg: Any) -> BiopsyProcedure:
+    proc = BiopsyProcedure(ProcedureConfig(**cfg))
+    proc.links = _Links(None, None, client, "", "", {})  # type: ignore[arg-type]  # the robot link only
+    return proc
+
+
+def _imaged(proc: BiopsyProcedure, commanded_mm: float, seen_mm: float) -> None:
+    """Image tips since the guide last moved: three at the first position (odometer 40 mm), then the needle held
+    still ``commanded_mm`` further by the odometer, its three tips ``seen_mm`` deeper along the axis."""
+    first = ENTRY + 30.0 * AXIS
+    proc._inserted_mm = 40.0
+    proc._depth_marks = [(40.0, first + d * AXIS) for d in (-0.1, 0.0, 0.1)]
+    proc._inserted_mm = 40.0 + commanded_mm
+    now = first + seen_mm * AXIS
+    proc._still_tips = [now + d * AXIS for d in (-0.1, 0.0, 0.1)]
+    proc._window = [(ENTRY, t, AXIS, 0.9, proc._inserted_mm) for t in proc._still_tips]
+
+
+def _at_travel_end(client: RobotClient) -> Any:
+    """Counts set to the end of the insertion's travel (REREF_, no motion)."""
+    q = [0, 0, 0, 0, 0, 400]
+    client.rereference(q)
+    return client.wait_for_joint_state(lambda s: list(s.q) == q, 2.0)
+
+
+def test_the_steps_lost_since_the_guide_moved_are_given_back_once_and_then_capped(client):
+    proc = _procedure(client)
+    ctx = _Context()
+    js = _at_travel_end(client)
+    _imaged(proc, 40.0, 38.5)  # 1.5 mm lost of 40 mm: 6 steps
+    assert proc._insertion_shortfall() == pytest.approx((1.5, 40.0))
+    assert proc._rereference_insertion(ctx, js)
+    js = client.wait_for_joint_state(lambda s: s.q[-1] == 394, 2.0)
+    (applied,) = [e for e in ctx.events if isinstance(e, ev.CorrectionApplied)]
+    assert applied.action == "reref" and applied.q_offset_steps == [0, 0, 0, 0, 0, -6]
+    assert "advanced 1.50 mm less than the 40.0 mm commanded" in applied.detail["reason"]
+    assert proc.n_insertion_rerefs == 1
+    # Counted from here on: the same tips again show nothing lost.
+    assert proc._insertion_shortfall() == pytest.approx((0.0, 0.0))
+    # A rack that did not move (at its end stop) after 4 mm more by the odometer: 4 mm "lost", but only 2 steps are
+    # left of the procedure's 8.
+    js = _at_travel_end(client)
+    _imaged(proc, 44.0, 40.0)
+    assert proc._rereference_insertion(ctx, js)
+    assert client.wait_for_joint_state(lambda s: s.q[-1] == 398, 2.0).q[-1] == 398
+    assert ctx.events[-1].q_offset_steps[-1] == -2 and ctx.events[-1].detail["limited"]
+    # None left: never again in this procedure.
+    js = _at_travel_end(client)
+    _imaged(proc, 44.0, 40.0)
+    assert not proc._rereference_insertion(ctx, js)
+    assert client.joint_state is not None and client.joint_state.q[-1] == 400 and proc.n_insertion_rerefs == 2
+
+
+def test_a_shortfall_under_the_minimum_is_left_alone(client):
+    proc = _procedure(client)
+    ctx = _Context()
+    js = _at_travel_end(client)
+    _imaged(proc, 40.0, 39.2)  # 0.8 mm: within two positions' tip error along the needle
+    assert not proc._rereference_insertion(ctx, js) and not ctx.events
+
+
+def test_a_short_advance_re_references_at_most_a_tenth_of_its_steps(client):
+    proc = _procedure(client)
+    ctx = _Context()
+    js = _at_travel_end(client)
+    _imaged(proc, 6.0, 3.0)  # 3 mm "lost" of 6 mm commanded (24 steps): at most 2 of them
+    assert proc._rereference_insertion(ctx, js)
+    assert ctx.events[-1].q_offset_steps[-1] == -2 and ctx.events[-1].detail["limited"]
+
+
+def test_switched_off_nothing_is_re_referenced(client):
+    proc = _procedure(client, reref_insertion_at_travel_end=False)
+    ctx = _Context()
+    js = _at_travel_end(client)
+    _imaged(proc, 40.0, 37.0)
+    assert not proc._rereference_insertion(ctx, js) and not ctx.events
