@@ -247,7 +247,8 @@ class ProcedureConfig:
     """Right after a re-orientation (no insertion since), when the joint fit finds that it lost steps of a guide
     joint and the corrected line misses the target by more than ``target_tolerance_mm``, re-orient again in place
     (from the corrected counts, no retraction; ``max_reorients_in_place`` bounds it) instead of inserting along a
-    line that only the tolerance widened by the axis uncertainty over the depth to go accepts. Sphere 500008
+    line that only the tolerance widened by the axis uncertainty over the depth to go accepts; at most once per
+    retraction. Sphere 500008
     (eighteenth session): each re-orientation lost 2 yaw steps, the fit found them, the line (1.3–1.6 mm off, 1.5
     mm tolerance) passed within the widened tolerance 10 mm short, and near the target it did not: four
     retractions were spent, the real tip in the lesion throughout."""
@@ -332,6 +333,7 @@ class BiopsyProcedure:
         self.n_pullbacks = 0
         #: Re-orientations done again in place because the one before lost steps (redo_lossy_reorientation).
         self.n_reorients_redone = 0
+        self._redone_since_retraction = False
         #: Insertion re-references at the end of the travel (reref_insertion_at_travel_end).
         self.n_insertion_rerefs = 0
         self._insertion_reref_steps = 0
@@ -791,9 +793,12 @@ class BiopsyProcedure:
         joint (its re-reference moves a guide joint's count), and the corrected line misses the target by more
         than ``target_tolerance_mm`` (the plan continues only because the tolerance is widened by the axis
         uncertainty over the depth still to go), the re-orientation is done again where the needle is, from the
-        corrected counts, before any insertion."""
+        corrected counts, before any insertion. Once per retraction: far from the target the fit's offsets carry
+        the axis error, and redone re-orientations chasing it spent the in-place budget (sphere 700000, nineteenth
+        session: five at 43 mm to go, three of them redone, then ABORTED)."""
         c = self.config
-        if (not c.redo_lossy_reorientation or plan.decision != "continue" or plan.reref_steps is None
+        if (not c.redo_lossy_reorientation or self._redone_since_retraction
+                or plan.decision != "continue" or plan.reref_steps is None
                 or self._reoriented_at_mm is None or self._inserted_mm > self._reoriented_at_mm + 0.5
                 or not np.isfinite(plan.miss_mm) or plan.miss_mm <= c.target_tolerance_mm):
             return plan
@@ -1084,12 +1089,15 @@ class BiopsyProcedure:
                 self._end_safely(ctx, "tracker", f"still off target after {self._reorients_in_place - 1} "
                                                  "re-orientations at the same depth")
                 return
-            self.n_reorients_redone += "reorientation_redone" in plan.extra
+            if "reorientation_redone" in plan.extra:
+                self.n_reorients_redone += 1
+                self._redone_since_retraction = True
         elif plan.decision == "retract":
             if self.n_retractions >= c.max_retractions:
                 self._end_safely(ctx, "tracker", f"still off target after {self.n_retractions} retractions")
                 return
             self.n_retractions += 1
+            self._redone_since_retraction = False
             # Never retract past the guide: the controller would refuse it (out of limits).
             js = links.robot.joint_state
             depth = self.robot_model.from_steps(js.q)[-1] if js is not None else c.correction.retract_mm

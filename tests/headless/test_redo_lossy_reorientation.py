@@ -76,6 +76,7 @@ def test_a_reorientation_that_lost_steps_is_redone_in_place_before_any_insertion
         # itself shifts the real depth to go by a fraction of a millimetre).
         assert abs(nxt["true_ahead_mm"] - between[-1]["true_ahead_mm"]) < 3.0
         assert rep["n_reorients_redone"] >= 1, rep  # counted in the report
+        assert rep["n_reorients_redone"] <= rep["n_retractions"], rep  # at most once per retraction
         return
     pytest.fail(f"no re-orientation redone in three runs: {seen}")
 
