@@ -189,8 +189,8 @@ class ProcedureConfig:
     into its end stop."""
     insertion_reref_min_mm: float = 1.0
     """Smallest shortfall that re-references the insertion at the travel end: the image's estimate of it carries
-    the tip estimates' error along the needle at two positions (0.5 mm seen with no step lost, in the test that
-    loses them all before the first image)."""
+    the tip estimates' error along the needle at two positions (0.5 and 1.0 mm seen with no step lost, in two runs of
+    the headless test that loses them all before the first image; the second on a loaded machine)."""
     insertion_reref_max_fraction: float = 0.1
     """Largest insertion re-reference at the travel end, as a fraction of the steps commanded since the guide last
     moved (skipping loses a few per cent of them)."""

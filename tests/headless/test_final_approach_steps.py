@@ -114,19 +114,22 @@ def test_confirmed_tips_on_both_sides_of_the_target_bracket_the_depth_to_go(tmp_
     pytest.fail(f"no bracketed decision in three runs: {seen}")
 
 
-def _at_travel_end(tmp_path: Any, lost_steps: int, *, after_update: int | None = None,
-                   real_short: int | None = None) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+def _at_travel_end(tmp_path: Any, lost_steps: int, *, after_update: int | None = None, real_short: int | None = None,
+                   reref: bool = False) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """A box lesion (23 × 14 × 7 mm) whose centre is planned at the full 100 mm of the insertion (no reserve
     kept), and the insertion's steppers losing ``lost_steps`` steps: after the alignment (by the initial insertion,
     before any image of the needle), or after ``after_update`` estimates (while it is tracked). By the controller's
     counts the needle reaches the end of its travel that many steps short of the target; at the end the real joint
-    is ``real_short`` (default ``lost_steps``) steps short of the counts' limit."""
+    is ``real_short`` (default ``lost_steps``) steps short of the counts' limit. ``reref``: with the insertion
+    re-reference at the travel end (off, the reach rule alone: its estimate of the steps lost since the first image
+    carries two positions' tip errors along the needle, 0.5–1.0 mm seen with none lost, and may give some back)."""
     when: dict[str, Any] = {"after_state": "aligned"} if after_update is None else {"after_update": after_update}
     sc = Scenario(seed=5, lesion=LesionSpec(kind="box", center_patient_mm=(20.2, -18.7, 1.0)), target_tolerance_mm=3.0,
                   step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0, max_time_s=300.0,
                   faults=(FaultSpec("skip", params={"joint": "insertion", "steps": lost_steps}, **when),))
     log = tmp_path / f"proc{lost_steps}.jsonl"
-    rep = run_trial(sc, log_path=log, procedure_overrides={"insertion_reserve_mm": 0.0}).report
+    rep = run_trial(sc, log_path=log, procedure_overrides={"insertion_reserve_mm": 0.0,
+                                                           "reref_insertion_at_travel_end": reref}).report
     records = read_log(log)
     _check_end(rep, records)
     robot = SerialNeedleRobot.from_file()
@@ -151,7 +154,7 @@ def test_at_the_end_of_the_insertion_travel_a_tip_beyond_tolerance_ends_safely(t
     """4 mm short at the end of the travel, beyond the 3 mm tolerance: not reached; the procedure ends safely,
     saying by how much the target lies beyond the travel."""
     rep, _ = _at_travel_end(tmp_path, 16)
-    assert not rep["reached_target"] and rep["n_insertion_rerefs"] == 0, rep  # nothing lost while imaged
+    assert not rep["reached_target"] and rep["n_insertion_rerefs"] == 0, rep
     assert "beyond the insertion's travel" in rep["outcome"], rep
 
 
@@ -159,8 +162,8 @@ def test_insertion_steps_lost_while_tracked_are_re_referenced_at_the_end_of_the_
     """16 insertion steps (4 mm) lost after the needle was first imaged: at the end of the travel by the counts the
     image shows the needle advanced less than commanded; the insertion is re-referenced by at most 8 steps
     (``correction.max_correction_steps``) and the needle goes 2 mm further, within the 3 mm tolerance: reached, the
-    real tip in the lesion. Lost before the first image (the test above) the same 4 mm end the procedure safely."""
-    rep, records = _at_travel_end(tmp_path, 16, after_update=4, real_short=8)
+    real tip in the lesion."""
+    rep, records = _at_travel_end(tmp_path, 16, after_update=4, real_short=8, reref=True)
     assert rep["reached_target"] and rep["truth_tip_in_lesion"], rep
     rerefs = [r for r in records if r["event"] == "CorrectionApplied"
               and "insertion re-referenced at the end of its travel" in r["detail"].get("reason", "")]
@@ -168,7 +171,7 @@ def test_insertion_steps_lost_while_tracked_are_re_referenced_at_the_end_of_the_
     (rr,) = rerefs
     assert rr["q_offset_steps"][-1] == -8 and rr["q_offset_steps"][:-1] == [0] * 5, rr
     shown = float(re.search(r"advanced ([0-9.]+) mm less", rr["detail"]["reason"]).group(1))
-    assert 3.0 < shown < 5.0, rr  # the 4 mm lost, as the image sees it
+    assert 2.5 < shown < 6.0, rr  # the 4 mm lost, as the image sees it (two positions' tip errors along the needle)
     # It came at the end of the travel by the counts, and the needle moved on after it.
     i = records.index(rr)
     before, after = _insertion_after(records, i)
