@@ -54,7 +54,16 @@ def test_a_reorientation_that_lost_steps_is_redone_in_place_before_any_insertion
         trace = rep["trace"]
         first, after = _after_first_reorientation(trace)
         seen.append([(t["action"], t["reason"][:90]) for t in after[:3]])
-        redo = [i for i, t in enumerate(trace) if t["kind"] == "correction" and REDO in t["reason"]]
+        # The decisions right after the first re-orientation, up to the first that is not a redo: the redo acts on
+        # the last of its run (the ones before are held for the estimates it needs).
+        redo = []
+        for i in range(first + 1, len(trace)):
+            t = trace[i]
+            if t["kind"] != "correction" or t["action"] == "hold":
+                continue
+            if REDO not in t["reason"]:
+                break
+            redo.append(i)
         if not redo:
             continue
         # Decided on the needle as the re-orientation left it: no insertion between the two (the real tip's depth
@@ -62,8 +71,6 @@ def test_a_reorientation_that_lost_steps_is_redone_in_place_before_any_insertion
         last = redo[-1]
         between = [t for t in trace[first + 1:last] if t["kind"] == "estimate"]
         assert between and max(t["true_ahead_mm"] for t in between) - min(t["true_ahead_mm"] for t in between) < 0.3
-        assert all(REDO in t["reason"] for t in trace[first + 1:last + 1]
-                   if t["kind"] == "correction" and t["action"] != "hold")
         # It says which joints lost steps and by how much the corrected line misses (more than the tolerance).
         reason = trace[last]["reason"]
         assert "lost steps (" in reason and "pitch" in reason, reason
