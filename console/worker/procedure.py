@@ -248,10 +248,9 @@ class ProcedureConfig:
     joint and the corrected line misses the target by more than ``target_tolerance_mm``, re-orient again in place
     (from the corrected counts, no retraction; ``max_reorients_in_place`` bounds it) instead of inserting along a
     line that only the tolerance widened by the axis uncertainty over the depth to go accepts; at most once per
-    retraction. Sphere 500008
-    (eighteenth session): each re-orientation lost 2 yaw steps, the fit found them, the line (1.3–1.6 mm off, 1.5
-    mm tolerance) passed within the widened tolerance 10 mm short, and near the target it did not: four
-    retractions were spent, the real tip in the lesion throughout."""
+    retraction. Sphere 500008 (eighteenth session): each re-orientation lost 2 yaw steps, the fit found them, the
+    line (1.3–1.6 mm off, 1.5 mm tolerance) passed within the widened tolerance 10 mm short, and near the target it
+    did not: four retractions were spent, the real tip in the lesion throughout."""
     min_estimates_to_retract: int = 3
     """A retraction (and re-orientation) is decided only on an observation averaged over at least this many
     estimates of the needle since the guide last moved; with fewer, the needle is held where it is and imaged
