@@ -181,7 +181,8 @@ class ProcedureConfig:
     reref_insertion_at_travel_end: bool = True
     """At the end of the insertion's travel by the controller's counts, a confirmed tip still beyond the reach rule
     below: re-reference the insertion joint by the steps the image shows it lost since the guide last moved (the
-    odometer's advance less the tips' advance), then step on. The insertion stepper's losses are otherwise never
+    odometer's advance less the tips' advance; with ``insertion_reref_across_guide_moves`` at its earlier poses
+    too), then step on. The insertion stepper's losses are otherwise never
     re-referenced (the joint fit sees the needle's line; the final approach steers by the image tips), and the
     counts end the travel early by as much: sphere 500015 (eighteenth session) lost 8 insertion steps and ended 2.2
     mm short as out of travel, the real tip in the lesion. Bounded by ``insertion_reref_max_fraction`` and by
@@ -192,8 +193,15 @@ class ProcedureConfig:
     the tip estimates' error along the needle at two positions (0.5 and 1.0 mm seen with no step lost, in two runs of
     the headless test that loses them all before the first image; the second on a loaded machine)."""
     insertion_reref_max_fraction: float = 0.1
-    """Largest insertion re-reference at the travel end, as a fraction of the steps commanded since the guide last
-    moved (skipping loses a few per cent of them)."""
+    """Largest insertion re-reference at the travel end, as a fraction of the steps commanded over the positions
+    it is estimated on (skipping loses a few per cent of them)."""
+    insertion_reref_across_guide_moves: bool = True
+    """The insertion re-reference also counts what the needle lost at the guide's earlier poses: each pose's
+    odometer advance less its image tips' advance, from its first imaged position to its last before the guide
+    moved (the retraction and the guide's move between them are not imaged, so not counted). Off: only since the
+    guide last moved. Sphere 600046 (nineteenth session) lost 4 insertion steps before its last re-orientation and
+    1 after it, and ended 1.4 mm short as out of travel with the real tip in the lesion: the 1 alone is under
+    ``insertion_reref_min_mm``."""
     reach_at_travel_end: bool = True
     """At the end of the insertion's travel (by the controller's counts) the needle can go no deeper: a confirmed
     tip short of the target counts as reached when it lies within ``target_tolerance_mm`` of the target in 3D
@@ -325,6 +333,9 @@ class BiopsyProcedure:
         #: Image tips (``tip_source == "image"``) since the guide last moved, as (odometer reading (mm), tip): how far
         #: the needle really advanced against how far it was commanded to (``_insertion_shortfall``).
         self._depth_marks: list[tuple[float, FloatArray]] = []
+        #: The guide's earlier poses since the last insertion re-reference, as (mm the needle advanced less than
+        #: commanded, mm commanded) from each pose's first imaged position to its last (``_close_depth_pose``).
+        self._closed_depth_poses: list[tuple[float, float]] = []
         #: Confirmed tips of the still positions of the final approach since the guide last moved, as (odometer
         #: reading (mm), depth to go (mm)): ``ProcedureConfig.bracket_final_approach``.
         self._final_positions: list[tuple[float, float]] = []
@@ -879,9 +890,11 @@ class BiopsyProcedure:
     def _insertion_shortfall(self) -> tuple[float, float] | None:
         """(How much less the needle advanced than it was commanded to (mm), the commanded advance (mm)) since the
         first position imaged after the guide last moved: the odometer's advance less the image tips' advance along
-        the averaged axis, the first position's tips against the needle held still now (medians). None without
-        both. Steps lost by the insertion stepper show only here: the joint fit sees the needle's line, and the
-        final approach steers by the image tips, so nothing else needs them until the counts end the travel."""
+        the averaged axis, the first position's tips against the needle held still now (medians); with
+        ``insertion_reref_across_guide_moves`` plus the same of the guide's earlier poses (``_close_depth_pose``).
+        None without both ends here. Steps lost by the insertion stepper show only here: the joint fit sees the
+        needle's line, and the final approach steers by the image tips, so nothing else needs them until the counts
+        end the travel."""
         marks, still = self._depth_marks, self._still_tips[-5:]
         if not marks or len(still) < self.config.min_estimates_to_reach or not self._window:
             return None
@@ -890,13 +903,38 @@ class BiopsyProcedure:
         first = [t for at, t in marks if abs(at - first_at) <= 0.1]
         commanded = self._inserted_mm - first_at
         seen = float(np.median(np.array(still) @ axis)) - float(np.median(np.array(first) @ axis))
-        return commanded - seen, commanded
+        short = commanded - seen
+        if self.config.insertion_reref_across_guide_moves:
+            short += sum(lost for lost, _ in self._closed_depth_poses)
+            commanded += sum(cmd for _, cmd in self._closed_depth_poses)
+        return short, commanded
+
+    def _close_depth_pose(self) -> None:
+        """Before the needle is retracted or the guide moves: keep what the needle lost at this pose of the guide,
+        from its first imaged position to its last (the medians of their image tips along the averaged axis), for
+        the insertion re-reference (``_insertion_shortfall``), and clear the marks. The retraction and the guide's
+        move that follow are not imaged and so not counted. A pose imaged at one position only keeps nothing.
+        While the needle is far from the target it is imaged once per position (one estimate, then a step), so
+        either end may rest on one tip: as the estimate since the guide last moved does at its first position."""
+        marks, self._depth_marks = self._depth_marks, []
+        if not marks or not self._window:
+            return
+        _, _, axis, _ = self._smoothed()
+        first_at, last_at = marks[0][0], marks[-1][0]
+        first = [t for at, t in marks if abs(at - first_at) <= 0.1]
+        last = [t for at, t in marks if abs(at - last_at) <= 0.1]
+        if abs(last_at - first_at) <= 0.1:
+            return
+        commanded = last_at - first_at
+        seen = float(np.median(np.array(last) @ axis)) - float(np.median(np.array(first) @ axis))
+        self._closed_depth_poses.append((commanded - seen, commanded))
 
     def _rereference_insertion(self, ctx: WorkerContext, js: JointState) -> bool:
         """At the end of the insertion's travel by the counts, with the target still out of reach: re-reference the
-        insertion joint by the steps it lost since the guide last moved (``_insertion_shortfall``), when that is at
-        least ``insertion_reref_min_mm`` and ``correction.reref_deadband_steps``; at most
-        ``insertion_reref_max_fraction`` of the steps commanded since, and ``correction.max_correction_steps`` over
+        insertion joint by the steps it lost since the guide last moved, and at its earlier poses
+        (``_insertion_shortfall``), when that is at least ``insertion_reref_min_mm`` and
+        ``correction.reref_deadband_steps``; at most ``insertion_reref_max_fraction`` of the steps commanded over
+        them, and ``correction.max_correction_steps`` over
         the whole procedure. The tracker's tip reference moves with the counts. Whether it re-referenced
         (``reref_insertion_at_travel_end``)."""
         c = self.config
@@ -926,8 +964,11 @@ class BiopsyProcedure:
         if self.tracker is not None:
             self.tracker.insertion_rereferenced(-n * step)
         self._depth_marks = [(self._inserted_mm, t) for t in self._still_tips[-5:]]  # counted from here on
+        poses = len(self._closed_depth_poses)
+        self._closed_depth_poses = []
+        since = "since the guide last moved" if not poses else f"over the guide's last {poses + 1} poses"
         why = (f"insertion re-referenced at the end of its travel: the needle advanced {short_mm:.2f} mm less than "
-               f"the {commanded_mm:.1f} mm commanded since the guide last moved; counts {n} steps back "
+               f"the {commanded_mm:.1f} mm commanded {since}; counts {n} steps back "
                f"({n * step:.2f} mm of travel)")
         ctx.publish(ev.CorrectionApplied(action="reref", q_offset_steps=[0] * (len(q) - 1) + [-n],
                                          predicted_miss_mm=-1.0,
@@ -1078,6 +1119,8 @@ class BiopsyProcedure:
         # replan / retract: bounded re-orientation (and retraction) from the planner.
         if plan.decision == "retract" and len(self._window) < c.min_estimates_to_retract:
             return  # look again before retracting: the needle stays still, the next estimates join the window
+        # Before the needle or the guide moves (neither motion is imaged): what the needle lost at this pose.
+        self._close_depth_pose()
         in_place = (plan.decision == "retract" and self._reoriented_at_mm is not None
                     and self._inserted_mm <= self._reoriented_at_mm + 0.5)
         if in_place:

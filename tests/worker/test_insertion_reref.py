@@ -1,7 +1,7 @@
 """The insertion re-reference at the end of the travel (ProcedureConfig.reref_insertion_at_travel_end), on the real
 robot client against the simulated controller on loopback: its estimate of the steps lost, its bounds, and the
 whole procedure's cap (a tip estimate biased short at a rack already at its end stop must not re-reference the
-counts again after every step that could not move it)."""
+counts again after every step that could not move it), and what it counts of the guide's earlier poses."""
 
 from __future__ import annotations
 
@@ -121,3 +121,59 @@ def test_switched_off_nothing_is_re_referenced(client):
     js = _at_travel_end(client)
     _imaged(proc, 40.0, 37.0)
     assert not proc._rereference_insertion(ctx, js) and not ctx.events
+
+
+AXIS_BEFORE = np.array([0.0, 0.8, 0.6])  # the needle's line at the guide's pose before a re-orientation
+
+
+def _imaged_pose(proc: BiopsyProcedure, positions: list[tuple[float, float, int]], axis: Any = AXIS_BEFORE) -> None:
+    """Image tips at one pose of the guide: for each (odometer (mm), depth seen along ``axis`` (mm), how many tips)
+    a still position; the window holds the last position's estimates."""
+    proc._depth_marks = []
+    for at, depth, n in positions:
+        proc._inserted_mm = at
+        tips = [ENTRY + (depth + d) * axis for d in np.linspace(-0.1, 0.1, n)]
+        proc._depth_marks += [(at, t) for t in tips]
+    proc._window = [(ENTRY, t, axis, 0.9, proc._inserted_mm) for _, t in proc._depth_marks[-3:]]
+
+
+def test_the_steps_lost_at_the_guides_earlier_poses_are_counted_too(client):
+    """4 steps (1 mm) lost before a re-orientation and 1 (0.25 mm) after it: the 1 alone is under the 1 mm minimum
+    (sphere 600046, nineteenth session), both together are re-referenced; each pose is measured along its own line."""
+    proc = _procedure(client)
+    ctx = _Context()
+    js = _at_travel_end(client)
+    _imaged_pose(proc, [(20.0, 10.0, 3), (30.0, 19.6, 3), (40.0, 29.0, 3)])  # 20 mm commanded, 19 seen
+    proc._close_depth_pose()  # the guide is about to move
+    assert proc._depth_marks == [] and proc._closed_depth_poses == [pytest.approx((1.0, 20.0))]
+    _imaged(proc, 10.0, 9.75)  # after the re-orientation, along AXIS
+    assert proc._insertion_shortfall() == pytest.approx((1.25, 30.0))
+    assert proc._rereference_insertion(ctx, js)
+    assert client.wait_for_joint_state(lambda s: s.q[-1] == 395, 2.0).q[-1] == 395
+    (applied,) = [e for e in ctx.events if isinstance(e, ev.CorrectionApplied)]
+    assert applied.q_offset_steps[-1] == -5 and not applied.detail["limited"]
+    assert "1.25 mm less than the 30.0 mm commanded over the guide's last 2 poses" in applied.detail["reason"]
+    # Re-referenced: the earlier poses are not counted again.
+    assert proc._closed_depth_poses == [] and proc._insertion_shortfall() == pytest.approx((0.0, 0.0))
+
+
+def test_without_the_earlier_poses_only_the_steps_lost_since_the_guide_moved_count(client):
+    proc = _procedure(client, insertion_reref_across_guide_moves=False)
+    ctx = _Context()
+    js = _at_travel_end(client)
+    _imaged_pose(proc, [(20.0, 10.0, 3), (40.0, 29.0, 3)])
+    proc._close_depth_pose()
+    _imaged(proc, 10.0, 9.75)
+    assert proc._insertion_shortfall() == pytest.approx((0.25, 10.0))
+    assert not proc._rereference_insertion(ctx, js) and not ctx.events
+
+
+def test_a_pose_imaged_at_one_position_keeps_nothing_and_one_tip_at_an_end_is_enough(client):
+    proc = _procedure(client)
+    _imaged_pose(proc, [(20.0, 10.0, 5)])  # nothing commanded between its ends
+    proc._close_depth_pose()
+    assert proc._closed_depth_poses == [] and proc._depth_marks == []
+    # Far from the target the needle is imaged once per position: a pose whose ends have one tip each still counts.
+    _imaged_pose(proc, [(20.0, 10.0, 1), (25.0, 15.0, 1), (30.0, 18.5, 1)])
+    proc._close_depth_pose()
+    assert proc._closed_depth_poses == [pytest.approx((1.5, 10.0))]
