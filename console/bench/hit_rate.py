@@ -22,7 +22,9 @@ per lesion kind the closed-loop trials that stepped on beside the target, were b
 end of the insertion's travel (``{kind}_closed_loop_trials_step_beside`` / ``_bracketed`` /
 ``_reached_at_travel_end``), and those that re-oriented again in place after a re-orientation that lost steps or
 re-referenced the insertion at the end of its travel (``_reorientation_redone`` / ``_insertion_rereferenced``; per
-trial ``n_reorients_redone`` / ``n_insertion_rerefs``).
+trial ``n_reorients_redone`` / ``n_insertion_rerefs``, and for a closed-loop trial ``insertion_rerefs``, each
+re-reference's reason). Every trial records ``insertion_counts_ahead_steps``: by how many steps the controller's
+insertion count ends ahead of the real joint (the simulator's truth), the insertion's lost steps not given back.
 """
 
 from __future__ import annotations
@@ -47,6 +49,22 @@ def _final_approach(trace: list[dict[str, Any]]) -> dict[str, Any]:
     return {"final_decisions": counts,
             "final_bracketed": any("on both sides of the target" in t["reason"] for t in final),
             "final_reason": final[-1]["reason"] if final else ""}
+
+
+def _insertion_rerefs(trace: list[dict[str, Any]]) -> list[str]:
+    """The reasons of a closed-loop trial's insertion re-references at the end of the travel (what the images showed
+    lost, over how many poses of the guide, how many steps given back)."""
+    return [t["reason"] for t in trace if t["kind"] == "correction" and t["action"] == "reref"
+            and t["reason"].startswith("insertion re-referenced")]
+
+
+def _counts_ahead(rep: dict[str, Any]) -> int | None:
+    """By how many steps the controller's insertion count is ahead of the real joint at the end (the simulator's
+    truth; negative: behind, e.g. re-referenced by more than was lost)."""
+    believed, real = rep.get("truth_q_believed_steps"), rep.get("truth_q_real_steps")
+    if not believed or not real:
+        return None
+    return int(believed[-1]) - int(real[-1])
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -95,11 +113,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "n_retractions": rep["n_retractions"], "n_tip_retreats": rep["n_tip_retreats"],
                                "n_reorients_redone": rep["n_reorients_redone"],
                                "n_insertion_rerefs": rep["n_insertion_rerefs"],
+                               "insertion_counts_ahead_steps": _counts_ahead(rep),
                                "n_kinematic_tips": rep["n_kinematic_tips"],
                                "n_refiner_failures": [rep["n_tip_refiner_failures"],
                                                       rep["n_centre_refiner_failures"]],
                                "procedure_time_s": rep["procedure_time_s"],
                                **(_final_approach(rep["trace"]) if closed else {}),
+                               **({"insertion_rerefs": _insertion_rerefs(rep["trace"])} if closed else {}),
                                **({"trace": rep["trace"]} if closed and not hit else {})})
             done += 1
             bar.update()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from console.bench.hit_rate import _final_approach
+from console.bench.hit_rate import _counts_ahead, _final_approach, _insertion_rerefs
 
 
 def test_final_decisions_are_counted_and_the_last_reason_kept():
@@ -29,3 +29,17 @@ def test_a_bracketed_decision_is_flagged_and_no_final_approach_is_empty():
     assert _final_approach(trace)["final_bracketed"] is True
     assert _final_approach([{"kind": "state", "state": "aborted", "reason": "x"}]) == {
         "final_decisions": {}, "final_bracketed": False, "final_reason": ""}
+
+
+def test_the_insertion_re_references_and_the_counts_left_ahead_are_recorded():
+    trace = [{"kind": "correction", "action": "reref", "reason": "predicted miss 1.2 mm <= 3 mm; 20 mm to go"},
+             {"kind": "correction", "action": "reref",
+              "reason": "insertion re-referenced at the end of its travel: the needle advanced 1.25 mm less than the "
+                        "30.0 mm commanded over the guide's last 2 poses; counts 5 steps back (1.25 mm of travel)"},
+             {"kind": "correction", "action": "continue", "reason": "insertion re-referenced (not a reref)"}]
+    (why,) = _insertion_rerefs(trace)
+    assert "over the guide's last 2 poses" in why
+    assert _counts_ahead({"truth_q_believed_steps": [0, 1, 2, 3, 4, 400],
+                          "truth_q_real_steps": [0, 1, 2, 3, 4, 395]}) == 5
+    assert _counts_ahead({"truth_q_believed_steps": [400], "truth_q_real_steps": [403]}) == -3
+    assert _counts_ahead({}) is None
