@@ -186,8 +186,8 @@ class ProcedureConfig:
     re-referenced (the joint fit sees the needle's line; the final approach steers by the image tips), and the
     counts end the travel early by as much: sphere 500015 (eighteenth session) lost 8 insertion steps and ended 2.2
     mm short as out of travel, the real tip in the lesion. Bounded by ``insertion_reref_max_fraction`` and by
-    ``correction.max_correction_steps`` over the whole procedure; counts re-referenced too far only drive the rack
-    into its end stop."""
+    ``insertion_reref_max_steps`` over the whole procedure; counts re-referenced too far only drive the rack into its
+    end stop."""
     insertion_reref_min_mm: float = 1.0
     """Smallest shortfall that re-references the insertion at the travel end: the image's estimate of it carries
     the tip estimates' error along the needle at two positions (0.5 and 1.0 mm seen with no step lost, in two runs of
@@ -195,6 +195,12 @@ class ProcedureConfig:
     insertion_reref_max_fraction: float = 0.1
     """Largest insertion re-reference at the travel end, as a fraction of the steps commanded over the positions
     it is estimated on (skipping loses a few per cent of them)."""
+    insertion_reref_max_steps: int = 16
+    """Most steps the insertion is re-referenced by at the travel end over the whole procedure: a tip estimate biased
+    short at a rack already at its end stop would otherwise re-reference it again after every step that could not
+    move it. 16 steps (4 mm, 4 % of the travel): sphere 900050 (twentieth session) had lost 16 insertion steps in
+    all (2 % skipping over 400 steps, the scenario's upper end), and with the 8 of ``correction.max_correction_steps``
+    (the bound until then) would have ended 3 mm short as out of travel."""
     insertion_reref_across_guide_moves: bool = True
     """The insertion re-reference also counts what the needle lost at the guide's earlier poses: each pose's
     odometer advance less its image tips' advance, from its first imaged position to its last before the guide
@@ -934,7 +940,7 @@ class BiopsyProcedure:
         insertion joint by the steps it lost since the guide last moved, and at its earlier poses
         (``_insertion_shortfall``), when that is at least ``insertion_reref_min_mm`` and
         ``correction.reref_deadband_steps``; at most ``insertion_reref_max_fraction`` of the steps commanded over
-        them, and ``correction.max_correction_steps`` over
+        them, and ``insertion_reref_max_steps`` over
         the whole procedure. The tracker's tip reference moves with the counts. Whether it re-referenced
         (``reref_insertion_at_travel_end``)."""
         c = self.config
@@ -945,9 +951,9 @@ class BiopsyProcedure:
             return False
         short_mm, commanded_mm = got
         step = self.robot_model.joints[-1].step
-        # Over the whole procedure at most max_correction_steps: a tip estimate biased short at a rack already at its
-        # end stop would otherwise re-reference it again after every step that could not move it.
-        cap = min(c.correction.max_correction_steps - self._insertion_reref_steps,
+        # Over the whole procedure at most insertion_reref_max_steps: a tip estimate biased short at a rack already at
+        # its end stop would otherwise re-reference it again after every step that could not move it.
+        cap = min(c.insertion_reref_max_steps - self._insertion_reref_steps,
                   int(c.insertion_reref_max_fraction * commanded_mm / step))
         n = min(round(short_mm / step), cap)
         if short_mm < c.insertion_reref_min_mm or n < c.correction.reref_deadband_steps:
@@ -964,9 +970,11 @@ class BiopsyProcedure:
         if self.tracker is not None:
             self.tracker.insertion_rereferenced(-n * step)
         self._depth_marks = [(self._inserted_mm, t) for t in self._still_tips[-5:]]  # counted from here on
-        poses = len(self._closed_depth_poses)
+        earlier = [lost for lost, _ in self._closed_depth_poses] if c.insertion_reref_across_guide_moves else []
         self._closed_depth_poses = []
-        since = "since the guide last moved" if not poses else f"over the guide's last {poses + 1} poses"
+        parts = ", ".join(f"{v:.2f}" for v in [*earlier, short_mm - sum(earlier)])
+        since = ("since the guide last moved" if not earlier else
+                 f"over the guide's last {len(earlier) + 1} poses ({parts} mm, the oldest first)")
         why = (f"insertion re-referenced at the end of its travel: the needle advanced {short_mm:.2f} mm less than "
                f"the {commanded_mm:.1f} mm commanded {since}; counts {n} steps back "
                f"({n * step:.2f} mm of travel)")
@@ -1048,6 +1056,11 @@ class BiopsyProcedure:
                 decided("step beside", f"the still tips {lateral:.2f} mm beside the target, over "
                                        f"{c.target_tolerance_mm} mm, but their line passes {plan.miss_mm:.2f} mm, "
                                        f"within its tolerance: {step:.2f} mm on, {confirmed:.2f} mm to go")
+                # At the end of the travel by the counts, as below (sphere 900050, twentieth session, stepped beside
+                # there, 16 insertion steps lost, and ended 3.8 mm short as out of travel).
+                js = self._need_links().robot.joint_state
+                if js is not None and self._no_travel_left(js):
+                    self._rereference_insertion(ctx, js)
                 self._advance(ctx, step, confirmed)
                 return
             if tip is None or tip[1] > c.target_tolerance_mm:

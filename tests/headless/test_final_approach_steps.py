@@ -128,7 +128,9 @@ def _at_travel_end(tmp_path: Any, lost_steps: int, *, after_update: int | None =
                   step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0, max_time_s=300.0,
                   faults=(FaultSpec("skip", params={"joint": "insertion", "steps": lost_steps}, **when),))
     log = tmp_path / f"proc{lost_steps}.jsonl"
-    rep = run_trial(sc, log_path=log, procedure_overrides={"insertion_reserve_mm": 0.0,
+    # The re-reference's cap at the 8 steps it had until the twentieth session (its default is 16), so that where the
+    # needle ends does not depend on the image's estimate of the 16 lost.
+    rep = run_trial(sc, log_path=log, procedure_overrides={"insertion_reserve_mm": 0.0, "insertion_reref_max_steps": 8,
                                                            "reref_insertion_at_travel_end": reref}).report
     records = read_log(log)
     _check_end(rep, records)
@@ -161,8 +163,8 @@ def test_at_the_end_of_the_insertion_travel_a_tip_beyond_tolerance_ends_safely(t
 def test_insertion_steps_lost_while_tracked_are_re_referenced_at_the_end_of_the_travel(tmp_path):
     """16 insertion steps (4 mm) lost after the needle was first imaged: at the end of the travel by the counts the
     image shows the needle advanced less than commanded; the insertion is re-referenced by at most 8 steps
-    (``correction.max_correction_steps``) and the needle goes 2 mm further, within the 3 mm tolerance: reached, the
-    real tip in the lesion."""
+    (``insertion_reref_max_steps`` as set here) and the needle goes 2 mm further, within the 3 mm tolerance:
+    reached, the real tip in the lesion."""
     rep, records = _at_travel_end(tmp_path, 16, after_update=4, real_short=8, reref=True)
     assert rep["reached_target"] and rep["truth_tip_in_lesion"], rep
     rerefs = [r for r in records if r["event"] == "CorrectionApplied"

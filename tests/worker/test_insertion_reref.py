@@ -84,13 +84,13 @@ def test_the_steps_lost_since_the_guide_moved_are_given_back_once_and_then_cappe
     assert proc.n_insertion_rerefs == 1
     # Counted from here on: the same tips again show nothing lost.
     assert proc._insertion_shortfall() == pytest.approx((0.0, 0.0))
-    # A rack that did not move (at its end stop) after 4 mm more by the odometer: 4 mm "lost", but only 2 steps are
-    # left of the procedure's 8.
+    # A rack that did not move (at its end stop) after 4 mm more by the odometer: 4 mm "lost" (16 steps, within 10 %
+    # of the 44 mm), but only 10 steps are left of the procedure's 16 (insertion_reref_max_steps).
     js = _at_travel_end(client)
     _imaged(proc, 44.0, 40.0)
     assert proc._rereference_insertion(ctx, js)
-    assert client.wait_for_joint_state(lambda s: s.q[-1] == 398, 2.0).q[-1] == 398
-    assert ctx.events[-1].q_offset_steps[-1] == -2 and ctx.events[-1].detail["limited"]
+    assert client.wait_for_joint_state(lambda s: s.q[-1] == 390, 2.0).q[-1] == 390
+    assert ctx.events[-1].q_offset_steps[-1] == -10 and ctx.events[-1].detail["limited"]
     # None left: never again in this procedure.
     js = _at_travel_end(client)
     _imaged(proc, 44.0, 40.0)
@@ -152,7 +152,8 @@ def test_the_steps_lost_at_the_guides_earlier_poses_are_counted_too(client):
     assert client.wait_for_joint_state(lambda s: s.q[-1] == 395, 2.0).q[-1] == 395
     (applied,) = [e for e in ctx.events if isinstance(e, ev.CorrectionApplied)]
     assert applied.q_offset_steps[-1] == -5 and not applied.detail["limited"]
-    assert "1.25 mm less than the 30.0 mm commanded over the guide's last 2 poses" in applied.detail["reason"]
+    assert ("1.25 mm less than the 30.0 mm commanded over the guide's last 2 poses (1.00, 0.25 mm, the oldest first)"
+            in applied.detail["reason"])
     # Re-referenced: the earlier poses are not counted again.
     assert proc._closed_depth_poses == [] and proc._insertion_shortfall() == pytest.approx((0.0, 0.0))
 
