@@ -897,10 +897,24 @@ class BiopsyProcedure:
         """(How much less the needle advanced than it was commanded to (mm), the commanded advance (mm)) since the
         first position imaged after the guide last moved: the odometer's advance less the image tips' advance along
         the averaged axis, the first position's tips against the needle held still now (medians); with
-        ``insertion_reref_across_guide_moves`` plus the same of the guide's earlier poses (``_close_depth_pose``).
-        None without both ends here. Steps lost by the insertion stepper show only here: the joint fit sees the
-        needle's line, and the final approach steers by the image tips, so nothing else needs them until the counts
-        end the travel."""
+        ``insertion_reref_across_guide_moves`` plus the same of the guide's earlier poses (``_close_depth_pose``),
+        each pose's share counted only where positive. None without both ends here. Steps lost by the insertion
+        stepper show only here: the joint fit sees the needle's line, and the final approach steers by the image
+        tips, so nothing else needs them until the counts end the travel."""
+        got = self._pose_shares()
+        if got is None:
+            return None
+        shares, commanded = got
+        if len(shares) == 1:
+            return shares[0], commanded
+        # Each pose's share counts only where the needle advanced less than commanded: one whose tips advanced more
+        # lost nothing to give back (its share is the tip estimates' error), and would cancel another's loss (sphere
+        # 900050, twentieth session: 2.34, 1.07 and -1.59 mm over three poses, 4.25 mm lost).
+        return sum(max(v, 0.0) for v in shares), commanded
+
+    def _pose_shares(self) -> tuple[list[float], float] | None:
+        """What the needle lost at each pose counted by ``_insertion_shortfall``, the oldest first and this one last
+        (mm; negative: its tips advanced more than commanded), and the advance commanded over them (mm)."""
         marks, still = self._depth_marks, self._still_tips[-5:]
         if not marks or len(still) < self.config.min_estimates_to_reach or not self._window:
             return None
@@ -909,11 +923,9 @@ class BiopsyProcedure:
         first = [t for at, t in marks if abs(at - first_at) <= 0.1]
         commanded = self._inserted_mm - first_at
         seen = float(np.median(np.array(still) @ axis)) - float(np.median(np.array(first) @ axis))
-        short = commanded - seen
-        if self.config.insertion_reref_across_guide_moves:
-            short += sum(lost for lost, _ in self._closed_depth_poses)
-            commanded += sum(cmd for _, cmd in self._closed_depth_poses)
-        return short, commanded
+        earlier = self._closed_depth_poses if self.config.insertion_reref_across_guide_moves else []
+        return ([lost for lost, _ in earlier] + [commanded - seen],
+                commanded + sum(cmd for _, cmd in earlier))
 
     def _close_depth_pose(self) -> None:
         """Before the needle is retracted or the guide moves: keep what the needle lost at this pose of the guide,
@@ -946,8 +958,8 @@ class BiopsyProcedure:
         c = self.config
         if not c.reref_insertion_at_travel_end:
             return False
-        got = self._insertion_shortfall()
-        if got is None:
+        got, shares = self._insertion_shortfall(), self._pose_shares()
+        if got is None or shares is None:
             return False
         short_mm, commanded_mm = got
         step = self.robot_model.joints[-1].step
@@ -970,11 +982,11 @@ class BiopsyProcedure:
         if self.tracker is not None:
             self.tracker.insertion_rereferenced(-n * step)
         self._depth_marks = [(self._inserted_mm, t) for t in self._still_tips[-5:]]  # counted from here on
-        earlier = [lost for lost, _ in self._closed_depth_poses] if c.insertion_reref_across_guide_moves else []
         self._closed_depth_poses = []
-        parts = ", ".join(f"{v:.2f}" for v in [*earlier, short_mm - sum(earlier)])
-        since = ("since the guide last moved" if not earlier else
-                 f"over the guide's last {len(earlier) + 1} poses ({parts} mm, the oldest first)")
+        parts = ", ".join(f"{v:.2f}" for v in shares[0])
+        since = ("since the guide last moved" if len(shares[0]) == 1 else
+                 f"over the guide's last {len(shares[0])} poses ({parts} mm, the oldest first; a negative one counts "
+                 "as none)")
         why = (f"insertion re-referenced at the end of its travel: the needle advanced {short_mm:.2f} mm less than "
                f"the {commanded_mm:.1f} mm commanded {since}; counts {n} steps back "
                f"({n * step:.2f} mm of travel)")

@@ -53,11 +53,12 @@ def test_steps_lost_before_a_reorientation_are_re_referenced_at_the_end_of_the_t
     assert rerefs and rep["n_insertion_rerefs"] == len(rerefs), (rerefs, rep)
     rr = rerefs[0]
     reason = rr["detail"]["reason"]
-    poses = re.search(r"over the guide's last (\d+) poses \(([-0-9., ]+) mm, the oldest first\)", reason)
+    poses = re.search(r"over the guide's last (\d+) poses \(([-0-9., ]+) mm, the oldest first", reason)
     assert poses and int(poses.group(1)) >= 2, reason
     parts = [float(v) for v in poses.group(2).split(",")]
     shown = float(re.search(r"advanced ([0-9.]+) mm less", reason).group(1))
-    assert len(parts) == int(poses.group(1)) and sum(parts) == pytest.approx(shown, abs=0.02), reason
+    assert len(parts) == int(poses.group(1)), reason
+    assert sum(max(v, 0.0) for v in parts) == pytest.approx(shown, abs=0.02), reason  # a negative share counts as none
     assert 2.0 < shown < 12.0, reason  # of the 9 mm lost: more than the 1 mm minimum, within reason
     # Given back in whole steps, at most the procedure's 16 (insertion_reref_max_steps) in all, never more than lost.
     steps = [-r["q_offset_steps"][-1] for r in rerefs]

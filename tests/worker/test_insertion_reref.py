@@ -152,10 +152,26 @@ def test_the_steps_lost_at_the_guides_earlier_poses_are_counted_too(client):
     assert client.wait_for_joint_state(lambda s: s.q[-1] == 395, 2.0).q[-1] == 395
     (applied,) = [e for e in ctx.events if isinstance(e, ev.CorrectionApplied)]
     assert applied.q_offset_steps[-1] == -5 and not applied.detail["limited"]
-    assert ("1.25 mm less than the 30.0 mm commanded over the guide's last 2 poses (1.00, 0.25 mm, the oldest first)"
+    assert ("1.25 mm less than the 30.0 mm commanded over the guide's last 2 poses (1.00, 0.25 mm, the oldest first"
             in applied.detail["reason"])
     # Re-referenced: the earlier poses are not counted again.
     assert proc._closed_depth_poses == [] and proc._insertion_shortfall() == pytest.approx((0.0, 0.0))
+
+
+def test_a_pose_whose_tips_advanced_more_than_commanded_does_not_cancel_another_pose_s_loss(client):
+    """Sphere 900050 (twentieth session): 2.34, 1.07 and -1.59 mm over three poses with 4.25 mm lost; the negative
+    share is the tip estimates' error at that pose, not steps that could be given back."""
+    proc = _procedure(client)
+    ctx = _Context()
+    js = _at_travel_end(client)
+    _imaged_pose(proc, [(20.0, 10.0, 1), (40.0, 28.5, 1)])  # 1.5 mm lost
+    proc._close_depth_pose()
+    _imaged(proc, 10.0, 10.8)  # its tips 0.8 mm further than commanded
+    assert proc._pose_shares() == (pytest.approx([1.5, -0.8]), pytest.approx(30.0))
+    assert proc._insertion_shortfall() == pytest.approx((1.5, 30.0))  # not 0.7, under the 1 mm minimum
+    assert proc._rereference_insertion(ctx, js)
+    assert ctx.events[-1].q_offset_steps[-1] == -6
+    assert "(1.50, -0.80 mm, the oldest first; a negative one counts as none)" in ctx.events[-1].detail["reason"]
 
 
 def test_without_the_earlier_poses_only_the_steps_lost_since_the_guide_moved_count(client):
