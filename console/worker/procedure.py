@@ -204,8 +204,8 @@ class ProcedureConfig:
     insertion_reref_across_guide_moves: bool = True
     """The insertion re-reference also counts what the needle lost at the guide's earlier poses: each pose's
     odometer advance less its image tips' advance, from its first imaged position to its last before the guide
-    moved (the retraction and the guide's move between them are not imaged, so not counted). Off: only since the
-    guide last moved. Sphere 600046 (nineteenth session) lost 4 insertion steps before its last re-orientation and
+    moved (the retraction and the guide's move between them are not imaged, so not counted), each pose's share only
+    where positive. Off: only since the guide last moved. Sphere 600046 (nineteenth session) lost 4 insertion steps before its last re-orientation and
     1 after it, and ended 1.4 mm short as out of travel with the real tip in the lesion: the 1 alone is under
     ``insertion_reref_min_mm``."""
     reach_at_travel_end: bool = True
