@@ -199,15 +199,15 @@ class ProcedureConfig:
     """Most steps the insertion is re-referenced by at the travel end over the whole procedure: a tip estimate biased
     short at a rack already at its end stop would otherwise re-reference it again after every step that could not
     move it. 16 steps (4 mm, 4 % of the travel): sphere 900050 (twentieth session) had lost 16 insertion steps in
-    all (2 % skipping over 400 steps, the scenario's upper end), and with the 8 of ``correction.max_correction_steps``
-    (the bound until then) would have ended 3 mm short as out of travel."""
+    all, twice the 8 of ``correction.max_correction_steps`` (the bound until then), and ended 3.8 mm short as out of
+    travel; with this bound and ``insertion_reref_across_guide_moves`` it was a hit."""
     insertion_reref_across_guide_moves: bool = True
     """The insertion re-reference also counts what the needle lost at the guide's earlier poses: each pose's
     odometer advance less its image tips' advance, from its first imaged position to its last before the guide
     moved (the retraction and the guide's move between them are not imaged, so not counted), each pose's share only
-    where positive. Off: only since the guide last moved. Sphere 600046 (nineteenth session) lost 4 insertion steps before its last re-orientation and
-    1 after it, and ended 1.4 mm short as out of travel with the real tip in the lesion: the 1 alone is under
-    ``insertion_reref_min_mm``."""
+    where positive. Off: only since the guide last moved. Sphere 600046 (nineteenth session) lost 4 insertion steps
+    before its last re-orientation and 1 after it, and ended 1.4 mm short as out of travel with the real tip in the
+    lesion: the 1 alone is under ``insertion_reref_min_mm``."""
     reach_at_travel_end: bool = True
     """At the end of the insertion's travel (by the controller's counts) the needle can go no deeper: a confirmed
     tip short of the target counts as reached when it lies within ``target_tolerance_mm`` of the target in 3D
@@ -952,9 +952,8 @@ class BiopsyProcedure:
         insertion joint by the steps it lost since the guide last moved, and at its earlier poses
         (``_insertion_shortfall``), when that is at least ``insertion_reref_min_mm`` and
         ``correction.reref_deadband_steps``; at most ``insertion_reref_max_fraction`` of the steps commanded over
-        them, and ``insertion_reref_max_steps`` over
-        the whole procedure. The tracker's tip reference moves with the counts. Whether it re-referenced
-        (``reref_insertion_at_travel_end``)."""
+        them, and ``insertion_reref_max_steps`` over the whole procedure. The tracker's tip reference moves with the
+        counts. Whether it re-referenced (``reref_insertion_at_travel_end``)."""
         c = self.config
         if not c.reref_insertion_at_travel_end:
             return False
