@@ -460,8 +460,9 @@ def test_tips_far_beyond_the_fk_tip_that_advance_with_the_insertion_are_believed
     # deeper than the FK says. Its tips are limited at first, then, having moved with the odometer by 4 mm
     # at a steady offset, believed; the reference they make is the real one.
     # The mask's own in-plane direction (no blend with the cross-section axis): the believed tips within 1.25 mm,
-    # against the 4.5 mm the FK is short by (measured 1.08, 0.47, 0.69 mm with numpy 2.4.6 / scipy 1.17.1, the
-    # twentieth session's fresh environment; under 1.0 mm with the packages before).
+    # against the 4.5 mm the FK is short by (measured 1.08, 0.47, 0.69 mm in the twentieth session's fresh
+    # environment, numpy 2.4.6 / scipy 1.17.1 / opencv 5.1, and the same with numpy 2.3.5, scipy 1.16.3 or opencv
+    # 4.14 put in its place; it had been under 1.0 mm in the nineteenth session's CI, for a reason not found).
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
     evs = _advancing(world, fk_short_mm=4.5, step_mm=2.0, n=5, in_plane_fusion=False)
     assert [e.estimate.tip_source for e in evs] == ["kinematics", "kinematics", "image", "image", "image"]
