@@ -902,15 +902,29 @@ class BiopsyProcedure:
         stepper show only here: the joint fit sees the needle's line, and the final approach steers by the image
         tips, so nothing else needs them until the counts end the travel."""
         got = self._pose_shares()
-        if got is None:
-            return None
-        shares, commanded = got
+        return None if got is None else (self._counted(got[0]), got[1])
+
+    @staticmethod
+    def _counted(shares: list[float]) -> float:
+        """The shortfall the re-reference acts on from the poses' shares (``_pose_shares``): this pose's alone, or
+        with earlier ones the sum of the positive shares."""
         if len(shares) == 1:
-            return shares[0], commanded
+            return shares[0]
         # Each pose's share counts only where the needle advanced less than commanded: one whose tips advanced more
         # lost nothing to give back (its share is the tip estimates' error), and would cancel another's loss (sphere
         # 900050, twentieth session: 2.34, 1.07 and -1.59 mm over three poses, 4.25 mm lost).
-        return sum(max(v, 0.0) for v in shares), commanded
+        return sum(max(v, 0.0) for v in shares)
+
+    @staticmethod
+    def _share(marks: list[tuple[float, FloatArray]], last: list[FloatArray], last_at: float,
+               axis: FloatArray) -> tuple[float, float]:
+        """(mm the needle advanced less than commanded, mm commanded) from the first position of ``marks`` to the tips
+        ``last`` at odometer ``last_at``: the odometer's advance less the median tips' advance along ``axis``."""
+        first_at = marks[0][0]
+        first = [t for at, t in marks if abs(at - first_at) <= 0.1]
+        commanded = last_at - first_at
+        seen = float(np.median(np.array(last) @ axis)) - float(np.median(np.array(first) @ axis))
+        return commanded - seen, commanded
 
     def _pose_shares(self) -> tuple[list[float], float] | None:
         """What the needle lost at each pose counted by ``_insertion_shortfall``, the oldest first and this one last
@@ -919,12 +933,9 @@ class BiopsyProcedure:
         if not marks or len(still) < self.config.min_estimates_to_reach or not self._window:
             return None
         _, _, axis, _ = self._smoothed()
-        first_at = marks[0][0]
-        first = [t for at, t in marks if abs(at - first_at) <= 0.1]
-        commanded = self._inserted_mm - first_at
-        seen = float(np.median(np.array(still) @ axis)) - float(np.median(np.array(first) @ axis))
+        lost_now, commanded = self._share(marks, still, self._inserted_mm, axis)
         earlier = self._closed_depth_poses if self.config.insertion_reref_across_guide_moves else []
-        return ([lost for lost, _ in earlier] + [commanded - seen],
+        return ([lost for lost, _ in earlier] + [lost_now],
                 commanded + sum(cmd for _, cmd in earlier))
 
     def _close_depth_pose(self) -> None:
@@ -938,14 +949,11 @@ class BiopsyProcedure:
         if not marks or not self._window:
             return
         _, _, axis, _ = self._smoothed()
-        first_at, last_at = marks[0][0], marks[-1][0]
-        first = [t for at, t in marks if abs(at - first_at) <= 0.1]
-        last = [t for at, t in marks if abs(at - last_at) <= 0.1]
-        if abs(last_at - first_at) <= 0.1:
+        last_at = marks[-1][0]
+        if abs(last_at - marks[0][0]) <= 0.1:
             return
-        commanded = last_at - first_at
-        seen = float(np.median(np.array(last) @ axis)) - float(np.median(np.array(first) @ axis))
-        self._closed_depth_poses.append((commanded - seen, commanded))
+        last = [t for at, t in marks if abs(at - last_at) <= 0.1]
+        self._closed_depth_poses.append(self._share(marks, last, last_at, axis))
 
     def _rereference_insertion(self, ctx: WorkerContext, js: JointState) -> bool:
         """At the end of the insertion's travel by the counts, with the target still out of reach: re-reference the
@@ -957,10 +965,10 @@ class BiopsyProcedure:
         c = self.config
         if not c.reref_insertion_at_travel_end:
             return False
-        got, shares = self._insertion_shortfall(), self._pose_shares()
-        if got is None or shares is None:
+        shares = self._pose_shares()
+        if shares is None:
             return False
-        short_mm, commanded_mm = got
+        short_mm, commanded_mm = self._counted(shares[0]), shares[1]
         step = self.robot_model.joints[-1].step
         # Over the whole procedure at most insertion_reref_max_steps: a tip estimate biased short at a rack already at
         # its end stop would otherwise re-reference it again after every step that could not move it.
