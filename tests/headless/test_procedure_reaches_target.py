@@ -39,6 +39,8 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     # Every move of the tip cross-section toward the entry is reported as it happens and counted in the report.
     retreats = [r for r in records if r["event"] == "Fault" and "shallower than predicted" in r["reason"]]
     assert rep["n_tip_retreats"] == len(retreats)
+    advances = [r for r in records if r["event"] == "Fault" and "entry cross-section moves to" in r["reason"]]
+    assert rep["n_entry_advances"] == len(advances)
     # Every estimate whose tip the tracker put at the odometer's depth is counted.
     kinematic = [r for r in records if r["event"] == "NeedleEstimate" and r["tip_source"] == "kinematics"]
     assert rep["n_kinematic_tips"] == len(kinematic)

@@ -172,3 +172,26 @@ def test_a_retreated_tip_cut_moves_back_along_the_needle_and_stops_short_of_the_
             planner.plan_cross_sections(NeedleLine(np.zeros(3), [1, 0, 0], 40.0), tip_retreat_mm=bad)
     with pytest.raises(PlanningError, match="min_cut_gap_mm"):
         PlannerConfig(min_cut_gap_mm=-1.0)
+
+
+def test_an_advanced_entry_cut_moves_deeper_along_the_needle_and_stops_short_of_the_tip_cut() -> None:
+    planner = SlicePlanner(PlannerConfig(entry_inset_mm=5.0, tip_backoff_mm=6.0, min_cut_gap_mm=2.0))
+    for needle in _random_needles(50, seed=10):
+        base = planner.plan_cross_sections(needle)
+        for advance in (1.0, 5.0, 15.0, 100.0):
+            plan = planner.plan_cross_sections(needle, entry_advance_mm=advance)
+            assert _conforming(plan.entry)
+            assert plan.tip_cut_mm == pytest.approx(base.tip_cut_mm)
+            np.testing.assert_allclose(plan.tip.position, base.tip.position, atol=1e-12)
+            want = min(base.entry_cut_mm + advance, max(base.entry_cut_mm, base.tip_cut_mm - 2.0))
+            assert plan.entry_cut_mm == pytest.approx(want)
+            assert _cut_depth(plan.entry, needle) == pytest.approx(want, abs=1e-9)
+            np.testing.assert_allclose(plan.entry.position, needle.point_at(want), atol=1e-9)
+            assert planner.cut_depths(needle.depth_mm, entry_advance_mm=advance) == pytest.approx(
+                (plan.entry_cut_mm, plan.tip_cut_mm))
+            # With the tip cut retreated too, the two never cross.
+            both = planner.plan_cross_sections(needle, entry_advance_mm=advance, tip_retreat_mm=advance)
+            assert both.entry_cut_mm <= both.tip_cut_mm + 1e-9
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(PlanningError, match="entry_advance_mm"):
+            planner.plan_cross_sections(NeedleLine(np.zeros(3), [1, 0, 0], 40.0), entry_advance_mm=bad)

@@ -1266,3 +1266,102 @@ def test_the_axis_trusts_refined_centres_more_than_centroids() -> None:
     img = lambda s: np.degrees(np.sqrt(2) * s / 20.0)  # noqa: E731
     assert s_plain == pytest.approx(1 / np.sqrt(1 / img(0.7) ** 2 + 1 / 3.0**2))
     assert s_ref == pytest.approx(1 / np.sqrt(1 / img(0.3) ** 2 + 1 / 3.0**2))
+
+
+class HiddenEntryWorld(World):
+    """A needle whose first ``hidden_mm`` past the entry give no artifact the segmenter can tell from its
+    surroundings (a skin surface the needle crosses obliquely: 5 mm along the needle it still lies at the breast's
+    edge, half in the air): every slice sees only the rest of it."""
+
+    def __init__(self, *args: object, hidden_mm: float, **kw: object) -> None:
+        super().__init__(*args, **kw)  # type: ignore[arg-type]
+        self.hidden_mm = hidden_mm
+
+    def acquire(self, acq: Acquisition) -> tuple[np.ndarray, np.ndarray, float]:
+        img, T = render_slice(acq.pose, self.entry + self.hidden_mm * self.direction, self.tip, rng=self.rng)
+        self.t += 0.289
+        return img, T, self.t
+
+
+def _entry_cut(trk: ThreeSliceTracker) -> float:
+    """How far past the predicted needle's entry, along it, the planned entry cross-section lies (after an
+    estimate, its entry is where the refined slice saw the needle begin)."""
+    pose = trk.planned_poses()[trk.config.entry_group]
+    needle = trk.predicted_needle()
+    return float((pose.position - needle.entry_patient) @ needle.direction_patient)
+
+
+def _round_robin(trk: ThreeSliceTracker, world: World, frames: int) -> list[TrackerEvent | None]:
+    """A scanner that cycles the three groups on its own, each set from ``planned_poses()`` before it is acquired
+    (as the procedure's does): the tip cross-section is acquired whether or not the entry one saw the needle."""
+    events: list[TrackerEvent | None] = []
+    for k in range(frames):
+        group = k % 3
+        img, T, t = world.acquire(Acquisition(group, trk.planned_poses()[group], "refined"))
+        events.append(trk.on_frame(group, img, T, t))
+    return events
+
+
+def test_an_entry_cross_section_that_cannot_see_the_needle_near_the_skin_moves_deeper_until_it_does() -> None:
+    """Hit-rate sphere 1000002: after a re-orientation the entry cut, 5 mm past the skin along the needle, lay at
+    the breast's edge and saw nothing in 40 looks while the tip cut saw the needle every time; no full update
+    completed and the procedure aborted 2.5 mm short. With the tip seen and the entry missed in its own plane, the
+    entry cut moves 5 mm deeper; the axis and full updates follow."""
+    world = HiddenEntryWorld([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=31, hidden_mm=8.0)
+    prior = _fk_prior(world, 0.5, 0.5)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(), tip_offset=ZERO, prior=prior)
+    assert _entry_cut(trk) == pytest.approx(5.0, abs=0.05)
+    events = _round_robin(trk, world, 12)
+    misses = [e for e in events if isinstance(e, MissEvent) and e.purpose == "entry"]
+    # The first entry miss comes before any tip cross-section: nothing says the needle is there, so nothing moves.
+    assert misses[0].reason == "entry cross-section: no detection"
+    assert "entry cross-section moves to 10.0 mm past the entry" in misses[1].reason
+    assert len(misses) == 2 and trk.entry_advances_total == 1
+    assert _entry_cut(trk) == pytest.approx(10.0, abs=0.2)
+    assert any(isinstance(e, AxisEvent) for e in events)
+    full = [e for e in events if isinstance(e, EstimateEvent) and not e.interim]
+    assert full and not full[-1].plane_from_prior and _tip_error(full[-1], world) < 1.5
+    assert _axis_error_deg(full[-1], world) < 1.5
+    # The skin does not move with the insertion: the advance holds while the needle goes deeper ...
+    world.depth += 4.0
+    trk.update_prior(NeedlePrior(prior.entry_patient, prior.direction_patient, world.depth))
+    assert _entry_cut(trk) == pytest.approx(10.0, abs=0.2)
+    # ... and ends when the guide moves (a new line through the skin).
+    trk.update_prior(NeedlePrior(prior.entry_patient, prior.direction_patient, world.depth), guide_moved=True)
+    assert _entry_cut(trk) == pytest.approx(5.0, abs=0.05)
+
+
+def test_without_the_entry_advance_a_needle_hidden_at_the_skin_never_gets_an_axis() -> None:
+    """The same needle with the advance switched off: the entry cross-section never sees it, so no axis and no
+    full update; every refined estimate is an interim one in a plane planned from the prior alone."""
+    world = HiddenEntryWorld([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=31, hidden_mm=8.0)
+    prior = _fk_prior(world, 0.5, 0.5)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(entry_advance_step_mm=0.0), tip_offset=ZERO,
+                            prior=prior)
+    events = _round_robin(trk, world, 24)
+    assert not any(isinstance(e, AxisEvent) for e in events)
+    estimates = [e for e in events if isinstance(e, EstimateEvent)]
+    assert estimates and all(e.interim and e.plane_from_prior for e in estimates)
+    assert trk.entry_advances_total == 0 and _entry_cut(trk) == pytest.approx(5.0, abs=0.05)
+
+
+def test_the_entry_advance_needs_the_tip_seen_and_is_bounded() -> None:
+    """No needle anywhere near the prior: the tip cross-section misses too, so the entry cut is never moved. A
+    needle hidden over its first 30 mm: the entry cut moves at most ``max_entry_advances`` times, 5 mm each."""
+    world = World([20.0, 0.0, 0.0], [-1.0, 0.0, 0.3], 40.0, seed=5)
+    far = NeedlePrior(world.entry + np.array([0.0, 60.0, 0.0]), world.direction, 40.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(), tip_offset=ZERO, prior=far)
+    _round_robin(trk, world, 15)
+    assert trk.entry_advances_total == 0 and _entry_cut(trk) == pytest.approx(5.0, abs=0.05)
+    deep = HiddenEntryWorld([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 40.0, seed=32, hidden_mm=30.0)
+    prior = NeedlePrior(deep.entry, deep.direction, deep.depth)
+    for max_advances in (3, 1):
+        trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(max_entry_advances=max_advances,
+                                                                    reacquire_after_misses=0),
+                                tip_offset=ZERO, prior=prior)
+        _round_robin(trk, deep, 30)
+        assert trk.entry_advances_total == max_advances
+        assert _entry_cut(trk) == pytest.approx(5.0 + 5.0 * max_advances, abs=0.2)
+    for bad in ({"entry_advance_step_mm": -1.0}, {"entry_advance_step_mm": float("nan")}, {"max_entry_advances": -1}):
+        with pytest.raises(TrackerError, match=next(iter(bad))):
+            TrackerConfig(**bad)  # type: ignore[arg-type]

@@ -53,7 +53,8 @@ class PlannerConfig:
     """If the two cuts would be closer than this (short insertion), they go to 25 % and 75 % of the depth."""
     min_cut_gap_mm: float = 2.0
     """A tip cut moved back toward the entry (``plan_cross_sections(tip_retreat_mm=...)``) stays at least this
-    far beyond the entry cut."""
+    far beyond the entry cut, and an entry cut moved deeper (``entry_advance_mm=...``) this far short of the tip
+    cut."""
     refined_roll: RefinedRoll = "b0"
     """Rotation of the refined plane about the needle: ``b0`` (contains B0) or the standard plane closest
     to ``sagittal`` / ``coronal`` / ``axial`` that contains the needle."""
@@ -185,12 +186,19 @@ class SlicePlanner:
         self._b0 = _unit(np.asarray(self.config.b0_patient, dtype=np.float64))
 
     # ------------------------------------------------------------------ cross-sections
-    def cut_depths(self, depth_mm: float) -> tuple[float, float]:
-        """Where (mm past the entry) the entry and tip cross-sections cut a needle inserted ``depth_mm``."""
+    def cut_depths(self, depth_mm: float, *, entry_advance_mm: float = 0.0) -> tuple[float, float]:
+        """Where (mm past the entry) the entry and tip cross-sections cut a needle inserted ``depth_mm``.
+
+        ``entry_advance_mm`` moves the entry cut that much deeper, toward the tip (never closer to the tip cut than
+        ``min_cut_gap_mm``): the tracker's way past a stretch near the skin where the needle cannot be seen."""
         c = self.config
+        if not np.isfinite(entry_advance_mm) or entry_advance_mm < 0:
+            raise PlanningError(f"entry_advance_mm must be finite and >= 0, got {entry_advance_mm}")
         s_entry, s_tip = c.entry_inset_mm, depth_mm - c.tip_backoff_mm
         if s_tip - s_entry < c.min_baseline_mm:
             s_entry, s_tip = 0.25 * depth_mm, 0.75 * depth_mm
+        if entry_advance_mm > 0:
+            s_entry = min(s_entry + float(entry_advance_mm), max(s_entry, s_tip - c.min_cut_gap_mm))
         return float(s_entry), float(s_tip)
 
     def _cross_section(self, p: FloatArray, a: FloatArray, mode: CrossSectionMode) -> SlicePose:
@@ -205,14 +213,17 @@ class SlicePlanner:
         pose = SlicePose.from_normal(p, n, read_hint=read_hint)
         return pose.normalized_for_access_i()
 
-    def plan_cross_sections(self, needle: NeedleLine, *, tip_retreat_mm: float = 0.0) -> CrossSectionPlan:
+    def plan_cross_sections(self, needle: NeedleLine, *, tip_retreat_mm: float = 0.0,
+                            entry_advance_mm: float = 0.0) -> CrossSectionPlan:
         """The entry and tip cross-sections for ``needle``; each centred where it cuts the needle.
 
         ``tip_retreat_mm`` moves the tip cut that much back toward the entry (never closer to the entry cut
-        than ``min_cut_gap_mm``): the tracker's search for a needle shallower than predicted."""
+        than ``min_cut_gap_mm``): the tracker's search for a needle shallower than predicted.
+        ``entry_advance_mm`` moves the entry cut that much deeper first (:meth:`cut_depths`): the tracker's way
+        past a needle that its entry cut cannot see near the skin."""
         c = self.config
         a = needle.direction_patient
-        s_entry, s_tip = self.cut_depths(needle.depth_mm)
+        s_entry, s_tip = self.cut_depths(needle.depth_mm, entry_advance_mm=entry_advance_mm)
         if not np.isfinite(tip_retreat_mm) or tip_retreat_mm < 0:
             raise PlanningError(f"tip_retreat_mm must be finite and >= 0, got {tip_retreat_mm}")
         if tip_retreat_mm > 0:

@@ -41,7 +41,14 @@ from tracker_core.localization import (
 from .axis_estimate import AxisEstimate, CrossSectionObservation, CrossSectionPurpose, axis_from_cross_sections
 from .movement import Movement, MovementConfig, analyse_movement
 from .roi_gate import DetectionLike, gate_cross_section, gate_refined, roi_window
-from .slice_planner import NeedleLine, PlannerConfig, PlanningError, SlicePlanner, plane_contains_line
+from .slice_planner import (
+    CrossSectionPlan,
+    NeedleLine,
+    PlannerConfig,
+    PlanningError,
+    SlicePlanner,
+    plane_contains_line,
+)
 
 Purpose = Literal["entry", "tip", "refined", "search"]
 #: How an estimate's tip relates to the odometer prediction ("image": no usable reference yet, and not far
@@ -236,6 +243,16 @@ class TrackerConfig:
     or a reset from the prior, ends the search."""
     max_tip_retreats: int = 4
     """At most this many retreats of the tip cut in a row."""
+    entry_advance_step_mm: float = 5.0
+    """When a full update's entry cross-section, in the plane planned for it, sees nothing while the tip
+    cross-section saw the needle (within ``max_pair_age_s``), the entry cut most likely falls where the needle
+    cannot be told from its surroundings: a skin surface that the needle crosses obliquely, so that 5 mm along
+    the needle it still lies at the breast's edge, its artifact half in the air. The entry cut moves this much
+    deeper for the retry (up to ``PlannerConfig.min_cut_gap_mm`` short of the tip cut; the axis's baseline
+    shortens by as much). The skin does not move with the insertion, so the advance holds until the guide moves
+    (a reset from the prior); 0 switches it off."""
+    max_entry_advances: int = 3
+    """At most this many advances of the entry cut since the guide last moved."""
     b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
     def __post_init__(self) -> None:
@@ -255,6 +272,10 @@ class TrackerConfig:
             raise TrackerError(f"fit_width_tilt must be finite and >= 0, got {self.fit_width_tilt}")
         if self.max_tip_retreats < 0:
             raise TrackerError(f"max_tip_retreats must be >= 0, got {self.max_tip_retreats}")
+        if not (np.isfinite(self.entry_advance_step_mm) and self.entry_advance_step_mm >= 0):
+            raise TrackerError(f"entry_advance_step_mm must be finite and >= 0, got {self.entry_advance_step_mm}")
+        if self.max_entry_advances < 0:
+            raise TrackerError(f"max_entry_advances must be >= 0, got {self.max_entry_advances}")
 
 
 @dataclass(frozen=True)
@@ -376,6 +397,10 @@ class ThreeSliceTracker:
         self._tip_retreat_mm = 0.0
         self._tip_retreats = 0
         self._tip_retreats_total = 0
+        #: How far (mm) the entry cross-section is planned beyond its usual cut, after how many advances.
+        self._entry_advance_mm = 0.0
+        self._entry_advances = 0
+        self._entry_advances_total = 0
         self._start_cycle("full")
         if prior is not None:
             self.update_prior(prior)
@@ -399,6 +424,12 @@ class ThreeSliceTracker:
         """How many times the tip cross-section was moved back toward the entry (a needle shallower than
         predicted) since the tracker was made."""
         return self._tip_retreats_total
+
+    @property
+    def entry_advances_total(self) -> int:
+        """How often the entry cross-section was moved deeper (a needle its entry cut could not see near the
+        skin) since the tracker was made."""
+        return self._entry_advances_total
 
     @property
     def path(self) -> UpdatePath:
@@ -438,6 +469,8 @@ class ThreeSliceTracker:
             self._rejected_tips = []
             self._fk_limited_tips = []
             self._end_tip_retreat()
+            self._entry_advance_mm = 0.0  # a new line through the skin
+            self._entry_advances = 0
             self._start_cycle("full")
 
     def insertion_rereferenced(self, delta_mm: float) -> None:
@@ -474,7 +507,7 @@ class ThreeSliceTracker:
     def planned_poses(self) -> dict[int, SlicePose]:
         """The pose each of the three slice groups should have now (for a caller that keeps all set)."""
         needle = self.predicted_needle()
-        cs = self.planner.plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm)
+        cs = self._plan_cross_sections(needle)
         c = self.config
         return {c.entry_group: cs.entry, c.tip_group: cs.tip, c.refined_group: self.planner.plan_refined(needle)}
 
@@ -489,7 +522,7 @@ class ThreeSliceTracker:
         cs = None
         for purpose, idx in self._pending:
             if purpose in ("entry", "tip"):
-                cs = cs or self.planner.plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm)
+                cs = cs or self._plan_cross_sections(needle)
                 pose = cs.entry if purpose == "entry" else cs.tip
                 out.append(Acquisition(c.entry_group if purpose == "entry" else c.tip_group, pose, purpose))
             elif purpose == "refined":
@@ -587,9 +620,8 @@ class ThreeSliceTracker:
             return ""
         needle = self.predicted_needle()
         try:
-            now = self.planner.plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm)
-            nxt = self.planner.plan_cross_sections(needle,
-                                                   tip_retreat_mm=self._tip_retreat_mm + c.tip_retreat_step_mm)
+            now = self._plan_cross_sections(needle)
+            nxt = self._plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm + c.tip_retreat_step_mm)
         except PlanningError:
             return ""
         if not self._in_plane(T, shape, now.tip) or nxt.tip_cut_mm >= now.tip_cut_mm - 1e-6:
@@ -599,6 +631,36 @@ class ThreeSliceTracker:
         self._tip_retreats_total += 1
         return (f"; the needle may be shallower than predicted: the tip cross-section moves back to "
                 f"{nxt.tip_cut_mm:.1f} mm past the entry")
+
+    def _plan_cross_sections(self, needle: NeedleLine, *, tip_retreat_mm: float | None = None,
+                             entry_advance_mm: float | None = None) -> CrossSectionPlan:
+        """The cross-sections for ``needle`` with the current tip retreat and entry advance (or those given)."""
+        return self.planner.plan_cross_sections(
+            needle, tip_retreat_mm=self._tip_retreat_mm if tip_retreat_mm is None else tip_retreat_mm,
+            entry_advance_mm=self._entry_advance_mm if entry_advance_mm is None else entry_advance_mm)
+
+    def _entry_advance(self, T: FloatArray, shape: tuple[int, int], t: float) -> str:
+        """After an entry cross-section miss: move the entry cut deeper if the tip cross-section saw the needle
+        within ``max_pair_age_s`` and the missed frame was in the plane planned for the entry (a frame still
+        acquired in an older plane says nothing about the new one). Returns a note for the miss ("" if not)."""
+        c = self.config
+        tp = self._cross.get("tip")
+        if (self._path != "full" or c.entry_advance_step_mm <= 0 or self._entry_advances >= c.max_entry_advances
+                or tp is None or abs(t - tp.acquired_at) > c.max_pair_age_s):
+            return ""
+        needle = self.predicted_needle()
+        try:
+            now = self._plan_cross_sections(needle)
+            nxt = self._plan_cross_sections(needle, entry_advance_mm=self._entry_advance_mm + c.entry_advance_step_mm)
+        except PlanningError:
+            return ""
+        if not self._in_plane(T, shape, now.entry) or nxt.entry_cut_mm <= now.entry_cut_mm + 1e-6:
+            return ""
+        self._entry_advance_mm += nxt.entry_cut_mm - now.entry_cut_mm
+        self._entry_advances += 1
+        self._entry_advances_total += 1
+        return (f"; the tip cross-section saw the needle, so the entry cut may lie where it cannot be seen (at the "
+                f"skin): the entry cross-section moves to {nxt.entry_cut_mm:.1f} mm past the entry")
 
     def _on_cross_section(self, purpose: CrossSectionPurpose, img: NDArray[np.generic], T: FloatArray,
                           t: float) -> TrackerEvent | None:
@@ -610,6 +672,8 @@ class ThreeSliceTracker:
             why = "no detection" if len(dets) == 0 else f"{len(dets)} detection(s), none within the ROI"
             if purpose == "tip":
                 why += self._tip_retreat(T, (int(img.shape[0]), int(img.shape[1])), t)
+            else:
+                why += self._entry_advance(T, (int(img.shape[0]), int(img.shape[1])), t)
             self._retry(purpose)
             return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         det, centre = hit
@@ -1048,7 +1112,7 @@ class ThreeSliceTracker:
         cycle_s = t - self._cycle_t0 if self._cycle_t0 is not None else 0.0
         self._updates_since_full += 1
         c = self.config
-        s_e, s_t = self.planner.cut_depths(self.predicted_needle().depth_mm)
+        s_e, s_t = self.planner.cut_depths(self.predicted_needle().depth_mm, entry_advance_mm=self._entry_advance_mm)
         better_axis = (s_t - s_e) >= c.reestimate_baseline_gain * max(self._axis_baseline_mm, 1e-6)
         need_full = (force_full or self._axis is None or better_axis or (mv is not None and mv.moved_laterally)
                      or (c.full_every > 0 and self._updates_since_full >= c.full_every))
