@@ -230,6 +230,13 @@ class ProcedureConfig:
     step after every update the full update seldom completed, so the axis of a shallow needle (several degrees
     out of the refined plane) was kept to the end of the insertion. A round-robin scanner brings the
     cross-sections in the next two slices; after this many the loop acts on the interim estimates as before."""
+    retraction_waits_for_axis: bool = True
+    """A retraction decided on a refined-only estimate, when the tracker's next update is a full one (it
+    re-estimates the axis: on a longer baseline than the axis in use, the needle moved across, or its periodic
+    one), waits for that update: the needle is held still once and the next estimate, on the new axis, decides.
+    A retraction cannot be taken back, and the axis in use may have been measured 15 mm shallower, where it is
+    weakest (sphere 1100047, twenty-first session: the axis from 29 mm in tissue, 2.3° off, predicted a 3.3 mm miss
+    at 43 mm and retracted a line that missed by 1.1 mm, the fourth retraction, so ABORTED)."""
     holds_before_advance: int = 4
     advance_to_be_seen_max_mm: float = 25.0
     """After every ``holds_before_advance`` holds in a row (0: never) a needle less than this deep in tissue (FK)
@@ -370,6 +377,10 @@ class BiopsyProcedure:
         self._holds = 0
         self._prior_plane_holds = 0
         self._interim_holds = 0
+        #: The latest estimate was refined-only and the tracker's next update re-estimates the axis; and whether a
+        #: retraction already waited for that update.
+        self._axis_update_next = False
+        self._retraction_waited = False
         self._last_estimate_at: float | None = None
         self._tracking_started_at: float | None = None
         self._frame_wait_since: float | None = None
@@ -736,6 +747,9 @@ class BiopsyProcedure:
         ctx.publish(event)
         if not c.act_on_estimates:
             return
+        self._axis_update_next = out.path == "refined_only" and out.next_path == "full" and not out.interim
+        if out.path != "refined_only":
+            self._retraction_waited = False
         if not out.plane_from_prior:
             self._prior_plane_holds = 0
         elif self._prior_plane_holds < c.max_prior_plane_holds:
@@ -1030,6 +1044,7 @@ class BiopsyProcedure:
         c = self.config
         offset = [] if plan.estimate is None else [round(float(v)) for v in plan.estimate.offset_steps]
         plan = self._deferred_retraction(plan)
+        plan = self._retraction_waiting_for_axis(plan)
         ctx.publish(ev.CorrectionApplied(action=plan.decision if plan.reref_steps is None or plan.decision != "continue"
                                          else "reref", q_offset_steps=offset,
                                          predicted_miss_mm=float(plan.miss_mm) if np.isfinite(plan.miss_mm) else -1.0,
@@ -1209,6 +1224,16 @@ class BiopsyProcedure:
                        reason=f"retraction deferred: the needle is {fk[0]:.1f} mm in tissue (< "
                               f"{c.min_retract_depth_mm:.0f} mm), too shallow for its axis to re-orient on; one "
                               f"insertion step along its line first ({plan.reason})")
+
+    def _retraction_waiting_for_axis(self, plan: CorrectionPlan) -> CorrectionPlan:
+        """The plan, or, for a retraction decided on a refined-only estimate whose next update re-estimates the axis
+        (``retraction_waits_for_axis``), a hold until that update, once per such wait."""
+        if (plan.decision != "retract" or not self.config.retraction_waits_for_axis or not self._axis_update_next
+                or self._retraction_waited):
+            return plan
+        self._retraction_waited = True
+        return replace(plan, decision="hold", insert_mm=None, joints_setpoint=None,
+                       reason=f"retraction waits for the next update, which re-estimates the axis ({plan.reason})")
 
     def _advance_to_be_seen(self, ctx: WorkerContext, why: str) -> None:
         """After ``holds_before_advance`` holds, or ``misses_before_advance`` slices without the needle, in a row
