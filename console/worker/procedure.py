@@ -747,9 +747,7 @@ class BiopsyProcedure:
         ctx.publish(event)
         if not c.act_on_estimates:
             return
-        self._axis_update_next = out.path == "refined_only" and out.next_path == "full" and not out.interim
-        if out.path != "refined_only":
-            self._retraction_waited = False
+        self._note_update_path(out)
         if not out.plane_from_prior:
             self._prior_plane_holds = 0
         elif self._prior_plane_holds < c.max_prior_plane_holds:
@@ -1224,6 +1222,13 @@ class BiopsyProcedure:
                        reason=f"retraction deferred: the needle is {fk[0]:.1f} mm in tissue (< "
                               f"{c.min_retract_depth_mm:.0f} mm), too shallow for its axis to re-orient on; one "
                               f"insertion step along its line first ({plan.reason})")
+
+    def _note_update_path(self, out: EstimateEvent) -> None:
+        """Whether the tracker's next update re-estimates the axis the latest (refined-only) estimate used; an
+        update that re-estimated it ends a retraction's wait (``retraction_waits_for_axis``)."""
+        self._axis_update_next = out.path == "refined_only" and out.next_path == "full" and not out.interim
+        if out.path != "refined_only":
+            self._retraction_waited = False
 
     def _retraction_waiting_for_axis(self, plan: CorrectionPlan) -> CorrectionPlan:
         """The plan, or, for a retraction decided on a refined-only estimate whose next update re-estimates the axis

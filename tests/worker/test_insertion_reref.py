@@ -5,50 +5,19 @@ counts again after every step that could not move it), and what it counts of the
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 
 from console.worker import events as ev
-from console.worker.procedure import BiopsyProcedure, ProcedureConfig, _Links
-from console.worker.states import State
-from robot_link import RobotClient, SimController, SimControllerConfig
+from console.worker.procedure import BiopsyProcedure
+from robot_link import RobotClient
+
+from .robot_context import RecordingContext, procedure_on
 
 AXIS = np.array([0.0, 0.6, 0.8])
 ENTRY = np.array([10.0, -20.0, 5.0])
-
-
-class _Context:
-    """The worker's side of a procedure step: the state, and the events it publishes (recorded)."""
-
-    def __init__(self) -> None:
-        self.events: list[ev.Event] = []
-        self.state = State.TRACKING
-
-    def set_state(self, new: State, reason: str = "") -> None:
-        self.state = new
-
-    def publish(self, event: ev.Event) -> None:
-        self.events.append(event)
-
-    def requests_pending(self) -> bool:
-        return False
-
-
-@pytest.fixture()
-def client() -> Iterator[RobotClient]:
-    with SimController(SimControllerConfig(port=0, step_rate_loaded_hz=400.0, step_rate_unloaded_hz=400.0)) as ctl, \
-            RobotClient(port=ctl.port, timeout_s=3.0, watchdog_s=1.5) as c:
-        c.wait_for_joint_state(lambda js: True, 2.0)
-        yield c
-
-
-def _procedure(client: RobotClient, **cfg: Any) -> BiopsyProcedure:
-    proc = BiopsyProcedure(ProcedureConfig(**cfg))
-    proc.links = _Links(None, None, client, "", "", {})  # type: ignore[arg-type]  # the robot link only
-    return proc
 
 
 def _imaged(proc: BiopsyProcedure, commanded_mm: float, seen_mm: float) -> None:
@@ -71,8 +40,8 @@ def _at_travel_end(client: RobotClient) -> Any:
 
 
 def test_the_steps_lost_since_the_guide_moved_are_given_back_once_and_then_capped(client):
-    proc = _procedure(client)
-    ctx = _Context()
+    proc = procedure_on(client)
+    ctx = RecordingContext()
     js = _at_travel_end(client)
     _imaged(proc, 40.0, 38.5)  # 1.5 mm lost of 40 mm: 6 steps
     assert proc._insertion_shortfall() == pytest.approx((1.5, 40.0))
@@ -99,16 +68,16 @@ def test_the_steps_lost_since_the_guide_moved_are_given_back_once_and_then_cappe
 
 
 def test_a_shortfall_under_the_minimum_is_left_alone(client):
-    proc = _procedure(client)
-    ctx = _Context()
+    proc = procedure_on(client)
+    ctx = RecordingContext()
     js = _at_travel_end(client)
     _imaged(proc, 40.0, 39.2)  # 0.8 mm: within two positions' tip error along the needle
     assert not proc._rereference_insertion(ctx, js) and not ctx.events
 
 
 def test_a_short_advance_re_references_at_most_a_tenth_of_its_steps(client):
-    proc = _procedure(client)
-    ctx = _Context()
+    proc = procedure_on(client)
+    ctx = RecordingContext()
     js = _at_travel_end(client)
     _imaged(proc, 6.0, 3.0)  # 3 mm "lost" of 6 mm commanded (24 steps): at most 2 of them
     assert proc._rereference_insertion(ctx, js)
@@ -116,8 +85,8 @@ def test_a_short_advance_re_references_at_most_a_tenth_of_its_steps(client):
 
 
 def test_switched_off_nothing_is_re_referenced(client):
-    proc = _procedure(client, reref_insertion_at_travel_end=False)
-    ctx = _Context()
+    proc = procedure_on(client, reref_insertion_at_travel_end=False)
+    ctx = RecordingContext()
     js = _at_travel_end(client)
     _imaged(proc, 40.0, 37.0)
     assert not proc._rereference_insertion(ctx, js) and not ctx.events
@@ -140,8 +109,8 @@ def _imaged_pose(proc: BiopsyProcedure, positions: list[tuple[float, float, int]
 def test_the_steps_lost_at_the_guides_earlier_poses_are_counted_too(client):
     """4 steps (1 mm) lost before a re-orientation and 1 (0.25 mm) after it: the 1 alone is under the 1 mm minimum
     (sphere 600046, nineteenth session), both together are re-referenced; each pose is measured along its own line."""
-    proc = _procedure(client)
-    ctx = _Context()
+    proc = procedure_on(client)
+    ctx = RecordingContext()
     js = _at_travel_end(client)
     _imaged_pose(proc, [(20.0, 10.0, 3), (30.0, 19.6, 3), (40.0, 29.0, 3)])  # 20 mm commanded, 19 seen
     proc._close_depth_pose()  # the guide is about to move
@@ -161,8 +130,8 @@ def test_the_steps_lost_at_the_guides_earlier_poses_are_counted_too(client):
 def test_a_pose_whose_tips_advanced_more_than_commanded_does_not_cancel_another_pose_s_loss(client):
     """Sphere 900050 (twentieth session): 2.34, 1.07 and -1.59 mm over three poses with 4.25 mm lost; the negative
     share is the tip estimates' error at that pose, not steps that could be given back."""
-    proc = _procedure(client)
-    ctx = _Context()
+    proc = procedure_on(client)
+    ctx = RecordingContext()
     js = _at_travel_end(client)
     _imaged_pose(proc, [(20.0, 10.0, 1), (40.0, 28.5, 1)])  # 1.5 mm lost
     proc._close_depth_pose()
@@ -175,8 +144,8 @@ def test_a_pose_whose_tips_advanced_more_than_commanded_does_not_cancel_another_
 
 
 def test_without_the_earlier_poses_only_the_steps_lost_since_the_guide_moved_count(client):
-    proc = _procedure(client, insertion_reref_across_guide_moves=False)
-    ctx = _Context()
+    proc = procedure_on(client, insertion_reref_across_guide_moves=False)
+    ctx = RecordingContext()
     js = _at_travel_end(client)
     _imaged_pose(proc, [(20.0, 10.0, 3), (40.0, 29.0, 3)])
     proc._close_depth_pose()
@@ -186,7 +155,7 @@ def test_without_the_earlier_poses_only_the_steps_lost_since_the_guide_moved_cou
 
 
 def test_a_pose_imaged_at_one_position_keeps_nothing_and_one_tip_at_an_end_is_enough(client):
-    proc = _procedure(client)
+    proc = procedure_on(client)
     _imaged_pose(proc, [(20.0, 10.0, 5)])  # nothing commanded between its ends
     proc._close_depth_pose()
     assert proc._closed_depth_poses == [] and proc._depth_marks == []
