@@ -974,6 +974,8 @@ def test_consecutive_misses_drop_the_estimate_and_re_acquire_from_the_prior() ->
     for k in range(5, 9):
         _, ev = _step(trk, world)
         assert isinstance(ev, MissEvent) and ev.consecutive_misses == k and "re-acquiring" not in ev.reason
+    # The entry cross-sections missed again and again after the last good cycle's tip: that moves no entry cut.
+    assert trk.entry_advances_total == 0
     seg.blind = False
     again = _track_to_estimate(trk, world)
     assert again.path == "full" and not again.interim and _tip_error(again, world) < 1.5

@@ -401,6 +401,8 @@ class ThreeSliceTracker:
         self._entry_advance_mm = 0.0
         self._entry_advances = 0
         self._entry_advances_total = 0
+        #: When the entry cross-section last saw nothing (None: it saw the needle since, or a reset).
+        self._entry_missed_at: float | None = None
         self._start_cycle("full")
         if prior is not None:
             self.update_prior(prior)
@@ -471,6 +473,7 @@ class ThreeSliceTracker:
             self._end_tip_retreat()
             self._entry_advance_mm = 0.0  # a new line through the skin
             self._entry_advances = 0
+            self._entry_missed_at = None
             self._start_cycle("full")
 
     def insertion_rereferenced(self, delta_mm: float) -> None:
@@ -641,12 +644,17 @@ class ThreeSliceTracker:
 
     def _entry_advance(self, T: FloatArray, shape: tuple[int, int], t: float) -> str:
         """After an entry cross-section miss: move the entry cut deeper if the tip cross-section saw the needle
-        within ``max_pair_age_s`` and the missed frame was in the plane planned for the entry (a frame still
-        acquired in an older plane says nothing about the new one). Returns a note for the miss ("" if not)."""
+        between the entry's previous miss and this one (within ``max_pair_age_s``) and the missed frame was in the
+        plane planned for the entry (a frame still acquired in an older plane says nothing about the new one).
+        A tip seen before the entry's previous miss does not count: a needle lost to every slice (a wrong
+        estimate, a blind spell) misses the entry again and again after its last good cycle. Returns a note for
+        the miss ("" if not)."""
         c = self.config
         tp = self._cross.get("tip")
+        before, self._entry_missed_at = self._entry_missed_at, t
         if (self._path != "full" or c.entry_advance_step_mm <= 0 or self._entry_advances >= c.max_entry_advances
-                or tp is None or abs(t - tp.acquired_at) > c.max_pair_age_s):
+                or tp is None or before is None or tp.acquired_at <= before
+                or abs(t - tp.acquired_at) > c.max_pair_age_s):
             return ""
         needle = self.predicted_needle()
         try:
@@ -681,6 +689,8 @@ class ThreeSliceTracker:
         if self.centre_refiner is not None and prob is not None:
             centre, refined = self._refine_centre(centre, img, prob, T, needle)
         n, _ = _plane_of(T)
+        if purpose == "entry":
+            self._entry_missed_at = None
         self._cross[purpose] = CrossSectionObservation(purpose, centre, n, int(np.count_nonzero(det.mask)),
                                                        float(det.score), t, self._centre_sigma_of(refined))
         e, tp = self._cross.get("entry"), self._cross.get("tip")
