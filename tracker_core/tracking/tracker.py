@@ -245,9 +245,10 @@ class TrackerConfig:
     """At most this many retreats of the tip cut in a row."""
     entry_advance_step_mm: float = 5.0
     """When a full update's entry cross-section, in the plane planned for it, sees nothing while the tip
-    cross-section saw the needle (within ``max_pair_age_s``), the entry cut most likely falls where the needle
-    cannot be told from its surroundings: a skin surface that the needle crosses obliquely, so that 5 mm along
-    the needle it still lies at the breast's edge, its artifact half in the air. The entry cut moves this much
+    cross-section saw the needle since the entry's previous miss (within ``max_pair_age_s``), the entry cut most
+    likely falls where the needle cannot be told from its surroundings: a skin surface that the needle crosses
+    obliquely, so that 5 mm along the needle it still lies at the breast's edge, its artifact half in the air.
+    The entry cut moves this much
     deeper for the retry (up to ``PlannerConfig.min_cut_gap_mm`` short of the tip cut; the axis's baseline
     shortens by as much). The skin does not move with the insertion, so the advance holds until the guide moves
     (a reset from the prior); 0 switches it off."""
