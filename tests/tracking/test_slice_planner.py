@@ -154,44 +154,36 @@ def test_planner_refuses_what_it_cannot_plan() -> None:
         SlicePlanner(PlannerConfig(refined_roll="axial")).plan_refined(NeedleLine(np.zeros(3), [0, 0, 1], 40.0))
 
 
-def test_a_retreated_tip_cut_moves_back_along_the_needle_and_stops_short_of_the_entry_cut() -> None:
+@pytest.mark.parametrize("moved", ["tip_retreat_mm", "entry_advance_mm"])
+def test_a_moved_cut_moves_along_the_needle_and_stops_short_of_the_other_cut(moved: str) -> None:
+    """A retreated tip cut moves back toward the entry, an advanced entry cut deeper toward the tip; neither comes
+    closer than ``min_cut_gap_mm`` to the other cut, which stays where it was."""
     planner = SlicePlanner(PlannerConfig(entry_inset_mm=5.0, tip_backoff_mm=6.0, min_cut_gap_mm=2.0))
-    for needle in _random_needles(50, seed=9):
+    tip_moves = moved == "tip_retreat_mm"
+    for needle in _random_needles(50, seed=9 if tip_moves else 10):
         base = planner.plan_cross_sections(needle)
-        for retreat in (1.0, 2.5, 7.5, 100.0):
-            plan = planner.plan_cross_sections(needle, tip_retreat_mm=retreat)
-            assert _conforming(plan.tip)
-            assert plan.entry_cut_mm == pytest.approx(base.entry_cut_mm)
-            np.testing.assert_allclose(plan.entry.position, base.entry.position, atol=1e-12)
-            want = max(base.tip_cut_mm - retreat, min(base.tip_cut_mm, base.entry_cut_mm + 2.0))
-            assert plan.tip_cut_mm == pytest.approx(want)
-            assert _cut_depth(plan.tip, needle) == pytest.approx(want, abs=1e-9)
-            np.testing.assert_allclose(plan.tip.position, needle.point_at(want), atol=1e-9)
-    for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(PlanningError, match="tip_retreat_mm"):
-            planner.plan_cross_sections(NeedleLine(np.zeros(3), [1, 0, 0], 40.0), tip_retreat_mm=bad)
-    with pytest.raises(PlanningError, match="min_cut_gap_mm"):
-        PlannerConfig(min_cut_gap_mm=-1.0)
-
-
-def test_an_advanced_entry_cut_moves_deeper_along_the_needle_and_stops_short_of_the_tip_cut() -> None:
-    planner = SlicePlanner(PlannerConfig(entry_inset_mm=5.0, tip_backoff_mm=6.0, min_cut_gap_mm=2.0))
-    for needle in _random_needles(50, seed=10):
-        base = planner.plan_cross_sections(needle)
-        for advance in (1.0, 5.0, 15.0, 100.0):
-            plan = planner.plan_cross_sections(needle, entry_advance_mm=advance)
-            assert _conforming(plan.entry)
-            assert plan.tip_cut_mm == pytest.approx(base.tip_cut_mm)
-            np.testing.assert_allclose(plan.tip.position, base.tip.position, atol=1e-12)
-            want = min(base.entry_cut_mm + advance, max(base.entry_cut_mm, base.tip_cut_mm - 2.0))
-            assert plan.entry_cut_mm == pytest.approx(want)
-            assert _cut_depth(plan.entry, needle) == pytest.approx(want, abs=1e-9)
-            np.testing.assert_allclose(plan.entry.position, needle.point_at(want), atol=1e-9)
-            assert planner.cut_depths(needle.depth_mm, entry_advance_mm=advance) == pytest.approx(
-                (plan.entry_cut_mm, plan.tip_cut_mm))
-            # With the tip cut retreated too, the two never cross.
-            both = planner.plan_cross_sections(needle, entry_advance_mm=advance, tip_retreat_mm=advance)
+        for amount in (1.0, 2.5, 5.0, 7.5, 15.0, 100.0):
+            plan = planner.plan_cross_sections(needle, **{moved: amount})
+            if tip_moves:
+                cut, pose, kept, kept_base = plan.tip_cut_mm, plan.tip, plan.entry, base.entry
+                want = max(base.tip_cut_mm - amount, min(base.tip_cut_mm, base.entry_cut_mm + 2.0))
+                assert plan.entry_cut_mm == pytest.approx(base.entry_cut_mm)
+            else:
+                cut, pose, kept, kept_base = plan.entry_cut_mm, plan.entry, plan.tip, base.tip
+                want = min(base.entry_cut_mm + amount, max(base.entry_cut_mm, base.tip_cut_mm - 2.0))
+                assert plan.tip_cut_mm == pytest.approx(base.tip_cut_mm)
+                assert planner.cut_depths(needle.depth_mm, entry_advance_mm=amount) == pytest.approx(
+                    (plan.entry_cut_mm, plan.tip_cut_mm))
+            assert _conforming(pose)
+            np.testing.assert_allclose(kept.position, kept_base.position, atol=1e-12)
+            assert cut == pytest.approx(want)
+            assert _cut_depth(pose, needle) == pytest.approx(want, abs=1e-9)
+            np.testing.assert_allclose(pose.position, needle.point_at(want), atol=1e-9)
+            # Both cuts moved: they never cross.
+            both = planner.plan_cross_sections(needle, entry_advance_mm=amount, tip_retreat_mm=amount)
             assert both.entry_cut_mm <= both.tip_cut_mm + 1e-9
     for bad in (-1.0, float("nan"), float("inf")):
-        with pytest.raises(PlanningError, match="entry_advance_mm"):
-            planner.plan_cross_sections(NeedleLine(np.zeros(3), [1, 0, 0], 40.0), entry_advance_mm=bad)
+        with pytest.raises(PlanningError, match=moved):
+            planner.plan_cross_sections(NeedleLine(np.zeros(3), [1, 0, 0], 40.0), **{moved: bad})
+    with pytest.raises(PlanningError, match="min_cut_gap_mm"):
+        PlannerConfig(min_cut_gap_mm=-1.0)

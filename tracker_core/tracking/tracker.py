@@ -622,12 +622,10 @@ class ThreeSliceTracker:
         if (self._path != "full" or c.tip_retreat_step_mm <= 0 or self._tip_retreats >= c.max_tip_retreats
                 or e is None or ("entry", 0) in self._pending or abs(t - e.acquired_at) > c.max_pair_age_s):
             return ""
-        needle = self.predicted_needle()
-        try:
-            now = self._plan_cross_sections(needle)
-            nxt = self._plan_cross_sections(needle, tip_retreat_mm=self._tip_retreat_mm + c.tip_retreat_step_mm)
-        except PlanningError:
+        plans = self._plans_now_and_next(tip_retreat_mm=self._tip_retreat_mm + c.tip_retreat_step_mm)
+        if plans is None:
             return ""
+        now, nxt = plans
         if not self._in_plane(T, shape, now.tip) or nxt.tip_cut_mm >= now.tip_cut_mm - 1e-6:
             return ""
         self._tip_retreat_mm += now.tip_cut_mm - nxt.tip_cut_mm
@@ -643,6 +641,15 @@ class ThreeSliceTracker:
             needle, tip_retreat_mm=self._tip_retreat_mm if tip_retreat_mm is None else tip_retreat_mm,
             entry_advance_mm=self._entry_advance_mm if entry_advance_mm is None else entry_advance_mm)
 
+    def _plans_now_and_next(self, **moved: float) -> tuple[CrossSectionPlan, CrossSectionPlan] | None:
+        """The cross-sections planned now for the predicted needle, and with a cut moved (``tip_retreat_mm`` /
+        ``entry_advance_mm``); None if either cannot be planned."""
+        needle = self.predicted_needle()
+        try:
+            return self._plan_cross_sections(needle), self._plan_cross_sections(needle, **moved)
+        except PlanningError:
+            return None
+
     def _entry_advance(self, T: FloatArray, shape: tuple[int, int], t: float) -> str:
         """After an entry cross-section miss: move the entry cut deeper if the tip cross-section saw the needle
         between the entry's previous miss and this one (within ``max_pair_age_s``) and the missed frame was in the
@@ -657,12 +664,10 @@ class ThreeSliceTracker:
                 or tp is None or before is None or tp.acquired_at <= before
                 or abs(t - tp.acquired_at) > c.max_pair_age_s):
             return ""
-        needle = self.predicted_needle()
-        try:
-            now = self._plan_cross_sections(needle)
-            nxt = self._plan_cross_sections(needle, entry_advance_mm=self._entry_advance_mm + c.entry_advance_step_mm)
-        except PlanningError:
+        plans = self._plans_now_and_next(entry_advance_mm=self._entry_advance_mm + c.entry_advance_step_mm)
+        if plans is None:
             return ""
+        now, nxt = plans
         if not self._in_plane(T, shape, now.entry) or nxt.entry_cut_mm <= now.entry_cut_mm + 1e-6:
             return ""
         self._entry_advance_mm += nxt.entry_cut_mm - now.entry_cut_mm
