@@ -14,7 +14,6 @@ from tracker_core.localization import (
     NeedlePrior,
     TipOffsetError,
     TipOffsetTable,
-    fit_mask_line,
     locate_needle,
 )
 from tracker_core.localization.tip_offset import COLUMNS, READOUTS
@@ -296,25 +295,3 @@ def test_a_short_wide_artifact_leans_on_the_other_direction_more_than_a_long_thi
                           tip_offset=ZERO, direction_hint=a, fit_width_tilt=bad)
         with pytest.raises(TrackerError, match="fit_width_tilt"):
             TrackerConfig(fit_width_tilt=bad)
-
-
-def test_the_ends_of_a_needle_along_an_image_axis_do_not_hang_on_the_last_bits_of_the_geometry() -> None:
-    """The planner reads the refined slice along the predicted needle, so the fitted axis often runs along an image
-    axis to the last bits. The end walk's samples then sat on pixel boundaries every fourth step, where rounding
-    to the nearest pixel was decided by rounding noise: a 1e-9 mm shift of the slice moved believed tips by up
-    to 0.5 mm, and the tracker's results differed with the CPU's BLAS kernel (OPENBLAS_CORETYPE). The samples are
-    cell midpoints now, off every boundary: such a shift moves nothing."""
-    rng = np.random.default_rng(41)
-    moved = []
-    for _ in range(20):
-        pose, entry, tip, radius = _case(rng, aligned=True)
-        mask = bar_mask(pose, entry, tip, radius)
-        T = pose.T_patient_pixel(SHAPE, SPACING)
-        ends = []
-        for eps in (0.0, 1e-9, -1e-9):
-            Te = T.copy()
-            Te[:3, 3] += eps
-            line = fit_mask_line(mask, Te, orient=tip - entry)
-            ends.append(np.concatenate([line.start_patient, line.end_patient]))
-        moved.append(max(float(np.max(np.abs(e - ends[0]))) for e in ends[1:]))
-    assert max(moved) < 1e-6

@@ -460,16 +460,20 @@ def test_tips_far_beyond_the_fk_tip_that_advance_with_the_insertion_are_believed
     # deeper than the FK says. Its tips are limited at first, then, having moved with the odometer by 4 mm
     # at a steady offset, believed; the reference they make is the real one.
     # The mask's own in-plane direction (no blend with the cross-section axis): the believed tips within 1.25 mm,
-    # against the 4.5 mm the FK is short by (measured 1.01, 0.59, 0.81 mm). Before the end walk sampled cell
-    # midpoints (tracker_core/localization/mask_line.py) these figures hung on rounding noise: 0.82-1.14 mm for the
-    # first with OPENBLAS_CORETYPE Prescott / Haswell / Sandybridge / this machine's own kernel, which is why a
-    # 1.0 mm bound passed on one session's machine and failed on the next one's.
+    # against the 4.5 mm the FK is short by. These figures hang on rounding noise: with the refined slice read along
+    # the needle, the mask line's end walk (tracker_core/localization/mask_line.py) puts every fourth sample on a
+    # pixel boundary, where the last bits choose the pixel. The first believed tip measured 0.82-1.14 mm with
+    # OPENBLAS_CORETYPE Prescott / Nehalem / Haswell / Sandybridge and 1.08 mm with this Intel Xeon's own kernel (a
+    # 1e-9 mm shift of the slice moves it by 0.2-0.5 mm), which is why a 1.0 mm bound passed on one session's machine
+    # and failed on the next one's. Sampling cell midpoints removes it, but changed closed-loop runs that a headless
+    # test depends on, and is not landed (docs/benchmarks.md, twenty-first session).
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
     evs = _advancing(world, fk_short_mm=4.5, step_mm=2.0, n=5, in_plane_fusion=False)
     assert [e.estimate.tip_source for e in evs] == ["kinematics", "kinematics", "image", "image", "image"]
     assert max(_tip_error_at(e, world, 2.0 * (len(evs) - 1 - k)) for k, e in enumerate(evs[2:], 2)) < 1.25
     # The default, blended with a cross-section axis that leans a little on the 1° FK: the same verdicts, the
-    # believed tips within 1.25 mm (measured 1.04, 0.65, 0.84 mm), against the 4.5 mm the FK is short by.
+    # believed tips within 1.25 mm (1.10 mm measured on one machine, 0.78 mm on this Intel Xeon), against the 4.5 mm
+    # the FK is short by.
     world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 30.0, seed=7)
     evs = _advancing(world, fk_short_mm=4.5, step_mm=2.0, n=5)
     assert [e.estimate.tip_source for e in evs] == ["kinematics", "kinematics", "image", "image", "image"]

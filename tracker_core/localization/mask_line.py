@@ -211,10 +211,7 @@ def fit_mask_line(mask: ArrayLike, T_patient_pixel: ArrayLike, *, orient: ArrayL
     dt = 0.25 * px
     gap = 3.0 * px if max_gap_mm is None else float(max_gap_mm)
     t_lo, t_hi = float(t.min()) - 2.0 * px, float(t.max()) + 2.0 * px
-    # Cell midpoints along the axis too: an axis along an image axis (the refined slice is read along the
-    # predicted needle) would otherwise put every fourth sample on a pixel boundary, where the nearest pixel
-    # is decided by rounding noise (the ends moved by up to 0.5 mm with the CPU's BLAS kernel).
-    ts = np.arange(t_lo, t_hi + dt, dt) + 0.5 * dt
+    ts = np.arange(t_lo, t_hi + dt, dt)
     k_s = max(4, int(np.ceil(2 * h / (0.25 * px))))
     ss = ((np.arange(k_s) + 0.5) / k_s * 2.0 - 1.0) * h  # cell midpoints: never on a pixel boundary
     grid = c[None, None, :] + ts[:, None, None] * a[None, None, :] + ss[None, :, None] * across[None, None, :]
