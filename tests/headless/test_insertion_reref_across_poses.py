@@ -68,11 +68,6 @@ def test_steps_lost_before_a_reorientation_are_re_referenced_at_the_end_of_the_t
 
 def test_counted_only_since_the_guide_last_moved_the_travel_ends_short(tmp_path):
     rep, records = _run(tmp_path, across=False)
-    assert not rep["reached_target"], rep
+    assert not rep["reached_target"] and rep["n_insertion_rerefs"] == 0, rep
     assert "beyond the insertion's travel" in rep["outcome"] and rep["robot_state_at_end"] in ("STOP", "EMERGENCY"), rep
-    # A re-reference, if any, counts only what the last pose's tips show (two runs in the twenty-first session saw
-    # just over the 1 mm minimum there: two positions' tip errors along the needle), never the earlier poses, and is
-    # too little.
-    rerefs = [r for r in records if r["event"] == "CorrectionApplied" and REREF in r["detail"].get("reason", "")]
-    assert rep["n_insertion_rerefs"] == len(rerefs) <= 1, rerefs
-    assert all("over the guide's last" not in r["detail"]["reason"] for r in rerefs), rerefs
+    assert not [r for r in records if r["event"] == "CorrectionApplied" and REREF in r["detail"].get("reason", "")]
