@@ -21,8 +21,9 @@ Every closed-loop trial also records what its final approach decided (``final_de
 per lesion kind the closed-loop trials that stepped on beside the target, were bracketed, or were reached at the
 end of the insertion's travel (``{kind}_closed_loop_trials_step_beside`` / ``_bracketed`` /
 ``_reached_at_travel_end``), and those that re-oriented again in place after a re-orientation that lost steps or
-re-referenced the insertion at the end of its travel (``_reorientation_redone`` / ``_insertion_rereferenced``; per
-trial ``n_reorients_redone`` / ``n_insertion_rerefs``, and for a closed-loop trial ``insertion_rerefs``, each
+re-referenced the insertion at the end of its travel, or held a retraction for the axis's re-estimate
+(``_reorientation_redone`` / ``_insertion_rereferenced`` / ``_retraction_waited``; per trial ``n_reorients_redone`` /
+``n_insertion_rerefs`` / ``n_retraction_waits``, and for a closed-loop trial ``insertion_rerefs``, each
 re-reference's reason). Every trial records ``insertion_counts_ahead_steps``: by how many steps the controller's
 insertion count ends ahead of the real joint (the simulator's truth), the insertion's lost steps not given back.
 """
@@ -114,6 +115,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "n_entry_advances": rep["n_entry_advances"],
                                "n_reorients_redone": rep["n_reorients_redone"],
                                "n_insertion_rerefs": rep["n_insertion_rerefs"],
+                               "n_retraction_waits": rep["n_retraction_waits"],
                                "insertion_counts_ahead_steps": _counts_ahead(rep),
                                "n_kinematic_tips": rep["n_kinematic_tips"],
                                "n_refiner_failures": [rep["n_tip_refiner_failures"],
@@ -134,7 +136,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                              ("bracketed", lambda t: t["final_bracketed"]),
                              ("reached_at_travel_end", lambda t: "end of the insertion's travel" in t["final_reason"]),
                              ("reorientation_redone", lambda t: t["n_reorients_redone"] > 0),
-                             ("insertion_rereferenced", lambda t: t["n_insertion_rerefs"] > 0)):
+                             ("insertion_rereferenced", lambda t: t["n_insertion_rerefs"] > 0),
+                             ("retraction_waited", lambda t: t["n_retraction_waits"] > 0)):
             summary[f"{kind}_closed_loop_trials_{key}"] = sum(1 for t in closed_trials if counted(t))
         refusals.extend(refused)
         summary[f"{kind}_closed_loop_hit_rate"] = hits[True] / n

@@ -359,6 +359,7 @@ class BiopsyProcedure:
         self._redone_since_retraction = False
         #: Insertion re-references at the end of the travel (reref_insertion_at_travel_end).
         self.n_insertion_rerefs = 0
+        self.n_retraction_waits = 0
         self._insertion_reref_steps = 0
         #: Sum of the insertions this console commanded (mm): advances each windowed tip to "now".
         self._inserted_mm = 0.0
@@ -1237,6 +1238,7 @@ class BiopsyProcedure:
                 or self._retraction_waited):
             return plan
         self._retraction_waited = True
+        self.n_retraction_waits += 1
         return replace(plan, decision="hold", insert_mm=None, joints_setpoint=None,
                        reason=f"retraction waits for the next update, which re-estimates the axis ({plan.reason})")
 
@@ -1514,6 +1516,7 @@ class BiopsyProcedure:
             "n_updates": self.n_updates, "n_corrections": self.n_corrections, "n_retractions": self.n_retractions,
             "n_pullbacks": self.n_pullbacks, "n_reorients_redone": self.n_reorients_redone,
             "n_insertion_rerefs": self.n_insertion_rerefs,
+            "n_retraction_waits": self.n_retraction_waits,
             "n_frames_skipped": self.n_frames_skipped,
             "n_tip_retreats": 0 if self.tracker is None else self.tracker.tip_retreats_total,
             "n_entry_advances": 0 if self.tracker is None else self.tracker.entry_advances_total,

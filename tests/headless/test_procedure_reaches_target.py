@@ -41,6 +41,10 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     assert rep["n_tip_retreats"] == len(retreats)
     advances = [r for r in records if r["event"] == "Fault" and "entry cross-section moves to" in r["reason"]]
     assert rep["n_entry_advances"] == len(advances)
+    # Every retraction held for the axis's re-estimate is logged as a hold saying so, and counted.
+    waits = [r for r in records if r["event"] == "CorrectionApplied" and r["action"] == "hold"
+             and str(r.get("detail", {}).get("reason", "")).startswith("retraction waits for the next update")]
+    assert rep["n_retraction_waits"] == len(waits)
     # Every estimate whose tip the tracker put at the odometer's depth is counted.
     kinematic = [r for r in records if r["event"] == "NeedleEstimate" and r["tip_source"] == "kinematics"]
     assert rep["n_kinematic_tips"] == len(kinematic)

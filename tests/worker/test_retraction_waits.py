@@ -51,6 +51,7 @@ def test_a_retraction_on_a_refined_only_estimate_waits_once_for_the_axis_update(
     assert held.detail["reason"].startswith("retraction waits for the next update, which re-estimates the axis (")
     assert "retract 10.0 mm and re-orient" in held.detail["reason"]  # what was decided is kept in the reason
     assert proc.n_retractions == 0 and proc._holds == 1
+    assert proc.n_retraction_waits == 1 and proc.summary()["n_retraction_waits"] == 1
     time.sleep(0.3)  # a retraction sent would have started by now (400 Hz steppers)
     js = client.wait_for_joint_state(lambda s: True, 2.0)
     assert list(js.q) == q and not js.moving
@@ -58,11 +59,13 @@ def test_a_retraction_on_a_refined_only_estimate_waits_once_for_the_axis_update(
     proc._note_update_path(_estimate("refined_only", "full"))
     plan = _retraction(q)
     assert proc._retraction_waiting_for_axis(plan) is plan
+    assert proc.n_retraction_waits == 1
     # The full update re-estimated the axis; the next wait may hold again.
     proc._note_update_path(_estimate("full", "refined_only"))
     assert proc._retraction_waiting_for_axis(plan) is plan
     proc._note_update_path(_estimate("refined_only", "full"))
     assert proc._retraction_waiting_for_axis(plan).decision == "hold"
+    assert proc.n_retraction_waits == 2  # the plans passed through unchanged were not counted
 
 
 def test_only_a_retraction_on_an_axis_about_to_be_re_estimated_waits(client):
@@ -86,3 +89,4 @@ def test_switched_off_the_retraction_does_not_wait(client):
     proc._note_update_path(_estimate("refined_only", "full"))
     plan = _retraction(q)
     assert proc._retraction_waiting_for_axis(plan) is plan
+    assert proc.n_retraction_waits == 0
