@@ -130,6 +130,7 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
         "n_reorients_redone": s["n_reorients_redone"],
         "n_insertion_rerefs": s["n_insertion_rerefs"],
         "n_retraction_waits": s["n_retraction_waits"],
+        "n_retraction_waits_overturned": s["n_retraction_waits_overturned"],
         "n_tip_retreats": s["n_tip_retreats"],
         "n_entry_advances": s["n_entry_advances"],
         "n_kinematic_tips": s["n_kinematic_tips"],

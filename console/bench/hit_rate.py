@@ -23,7 +23,8 @@ end of the insertion's travel (``{kind}_closed_loop_trials_step_beside`` / ``_br
 ``_reached_at_travel_end``), and those that re-oriented again in place after a re-orientation that lost steps or
 re-referenced the insertion at the end of its travel, or held a retraction for the axis's re-estimate
 (``_reorientation_redone`` / ``_insertion_rereferenced`` / ``_retraction_waited``; per trial ``n_reorients_redone`` /
-``n_insertion_rerefs`` / ``n_retraction_waits``, and for a closed-loop trial ``insertion_rerefs``, each
+``n_insertion_rerefs`` / ``n_retraction_waits``, with ``n_retraction_waits_overturned`` those whose next decision on
+the re-estimated axis was not a retraction, and for a closed-loop trial ``insertion_rerefs``, each
 re-reference's reason). Every trial records ``insertion_counts_ahead_steps``: by how many steps the controller's
 insertion count ends ahead of the real joint (the simulator's truth), the insertion's lost steps not given back.
 """
@@ -116,6 +117,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "n_reorients_redone": rep["n_reorients_redone"],
                                "n_insertion_rerefs": rep["n_insertion_rerefs"],
                                "n_retraction_waits": rep["n_retraction_waits"],
+                               "n_retraction_waits_overturned": rep["n_retraction_waits_overturned"],
                                "insertion_counts_ahead_steps": _counts_ahead(rep),
                                "n_kinematic_tips": rep["n_kinematic_tips"],
                                "n_refiner_failures": [rep["n_tip_refiner_failures"],

@@ -359,7 +359,11 @@ class BiopsyProcedure:
         self._redone_since_retraction = False
         #: Insertion re-references at the end of the travel (reref_insertion_at_travel_end).
         self.n_insertion_rerefs = 0
+        #: Retractions held for the axis's re-estimate (retraction_waits_for_axis), and those of them whose next
+        #: decision other than a hold, on the re-estimated axis, was not a retraction.
         self.n_retraction_waits = 0
+        self.n_retraction_waits_overturned = 0
+        self._wait_outcome_pending = False
         self._insertion_reref_steps = 0
         #: Sum of the insertions this console commanded (mm): advances each windowed tip to "now".
         self._inserted_mm = 0.0
@@ -1042,6 +1046,7 @@ class BiopsyProcedure:
         assert links is not None
         c = self.config
         offset = [] if plan.estimate is None else [round(float(v)) for v in plan.estimate.offset_steps]
+        self._note_wait_outcome(plan.decision)
         plan = self._deferred_retraction(plan)
         plan = self._retraction_waiting_for_axis(plan)
         ctx.publish(ev.CorrectionApplied(action=plan.decision if plan.reref_steps is None or plan.decision != "continue"
@@ -1231,6 +1236,16 @@ class BiopsyProcedure:
         if out.path != "refined_only":
             self._retraction_waited = False
 
+    def _note_wait_outcome(self, decision: str) -> None:
+        """After a retraction's wait, the first decision other than a hold (as the correction loop made it, before
+        any deferral) says whether the re-estimated axis confirmed the retraction; one that did not is counted
+        (``n_retraction_waits_overturned``)."""
+        if not self._wait_outcome_pending or decision == "hold":
+            return
+        self._wait_outcome_pending = False
+        if decision != "retract":
+            self.n_retraction_waits_overturned += 1
+
     def _retraction_waiting_for_axis(self, plan: CorrectionPlan) -> CorrectionPlan:
         """The plan, or, for a retraction decided on a refined-only estimate whose next update re-estimates the axis
         (``retraction_waits_for_axis``), a hold until that update, once per such wait."""
@@ -1239,6 +1254,7 @@ class BiopsyProcedure:
             return plan
         self._retraction_waited = True
         self.n_retraction_waits += 1
+        self._wait_outcome_pending = True
         return replace(plan, decision="hold", insert_mm=None, joints_setpoint=None,
                        reason=f"retraction waits for the next update, which re-estimates the axis ({plan.reason})")
 
@@ -1517,6 +1533,7 @@ class BiopsyProcedure:
             "n_pullbacks": self.n_pullbacks, "n_reorients_redone": self.n_reorients_redone,
             "n_insertion_rerefs": self.n_insertion_rerefs,
             "n_retraction_waits": self.n_retraction_waits,
+            "n_retraction_waits_overturned": self.n_retraction_waits_overturned,
             "n_frames_skipped": self.n_frames_skipped,
             "n_tip_retreats": 0 if self.tracker is None else self.tracker.tip_retreats_total,
             "n_entry_advances": 0 if self.tracker is None else self.tracker.entry_advances_total,

@@ -90,3 +90,37 @@ def test_switched_off_the_retraction_does_not_wait(client):
     plan = _retraction(q)
     assert proc._retraction_waiting_for_axis(plan) is plan
     assert proc.n_retraction_waits == 0
+
+
+def test_the_decision_after_a_wait_is_counted_when_it_is_not_a_retraction(client):
+    proc = _procedure(client)
+    ctx = RecordingContext()
+    q = list(client.wait_for_joint_state(lambda s: True, 2.0).q)
+    proc._note_update_path(_estimate("refined_only", "full"))
+    proc._act(ctx, _retraction(q))  # held: the wait
+    assert proc.n_retraction_waits == 1 and proc._wait_outcome_pending
+    # Holds in between (an interim estimate, a plane from the kinematics) decide nothing.
+    proc._note_update_path(_estimate("full", "refined_only", interim=True))
+    proc._act(ctx, CorrectionPlan("hold", "interim estimate", None, None, False, float("nan"), float("nan")))
+    assert proc._wait_outcome_pending and proc.n_retraction_waits_overturned == 0
+    # The estimate on the re-measured axis says the line passes: the retraction was overturned, counted once. (An
+    # operator request waits, so the worker starts no motion on these decisions.)
+    ctx.requests_pending = lambda: True  # type: ignore[method-assign]
+    cont = CorrectionPlan("continue", "predicted miss 1.0 mm <= 2.9 mm", None, None, False, 1.0, 50.0)
+    proc._act(ctx, cont)
+    assert proc.n_retraction_waits_overturned == 1 and not proc._wait_outcome_pending
+    proc._act(ctx, cont)
+    assert proc.n_retraction_waits_overturned == 1
+    assert proc.summary()["n_retraction_waits_overturned"] == 1
+    # A second wait that the new axis confirms (a retraction again) is not counted.
+    proc._note_update_path(_estimate("refined_only", "full"))
+    proc._act(ctx, _retraction(q))
+    assert proc.n_retraction_waits == 2 and proc._wait_outcome_pending
+    proc._note_update_path(_estimate("full", "refined_only"))
+    proc._act(ctx, _retraction(q))
+    assert proc.n_retraction_waits == 2 and proc.n_retraction_waits_overturned == 1 and not proc._wait_outcome_pending
+    assert [e.action for e in ctx.events if isinstance(e, ev.CorrectionApplied)] == [
+        "hold", "hold", "continue", "continue", "hold", "retract"]
+    time.sleep(0.3)
+    js = client.wait_for_joint_state(lambda s: True, 2.0)
+    assert list(js.q) == q and not js.moving  # nothing here moved the robot
