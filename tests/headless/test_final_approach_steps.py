@@ -89,9 +89,10 @@ def test_confirmed_tips_on_both_sides_of_the_target_bracket_the_depth_to_go(tmp_
     positions lie on both sides of it, the depth still to go comes from all of them through the odometer
     (``bracket_final_approach``), and the decision says so. A claimed success is a real one. (A run whose first
     confirmed tip happens to fall within 0.1 mm never crosses the target: the next seed is tried, at most
-    three.)"""
+    five. With the 0.25 mm insertion step that is common: in one CI run of 2026-12-22 seeds 0-2 all reached
+    within 0.10 mm without crossing.)"""
     seen = []
-    for seed in range(3):
+    for seed in range(5):
         log = tmp_path / f"proc{seed}.jsonl"
         rep = run_trial(_fast(seed), log_path=log, procedure_overrides={"depth_tolerance_mm": 0.1}).report
         records = read_log(log)
@@ -111,7 +112,7 @@ def test_confirmed_tips_on_both_sides_of_the_target_bracket_the_depth_to_go(tmp_
         depths = [r["to_go_mm"] for r in confirmed if r["seq"] < first["seq"]] + [float(here.group(1))]
         assert min(depths) < -0.1 and max(depths) > 0.1, depths
         return
-    pytest.fail(f"no bracketed decision in three runs: {seen}")
+    pytest.fail(f"no bracketed decision in five runs: {seen}")
 
 
 def _at_travel_end(tmp_path: Any, lost_steps: int, *, after_update: int | None = None, real_short: int | None = None,
