@@ -43,6 +43,10 @@ REPO = Path(__file__).resolve().parents[2]
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-train", type=int, default=2400, help="training slices")
     p.add_argument("--n-val", type=int, default=300, help="validation slices (picks the best epoch)")
+    p.add_argument("--val-split", choices=("val", "calib"), default="val",
+                   help="the split that picks the epoch and calibrates the thresholds: 'val' (the training ranges, "
+                        "other textures) or 'calib' (the training ranges widened by bands neither training nor "
+                        "test uses)")
     p.add_argument("--n-test", type=int, default=600, help="held-out test slices (other parameter ranges)")
     p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--batch-size", type=int, default=16)
@@ -153,6 +157,8 @@ def _card_md(card: dict[str, object]) -> str:
         f"- Training: {_training_line(card.get('training'))}", "",
         "## Data (all synthetic, from tracker_core.mrsim; no real scans)", "",
         f"- Slices: {card['data']}",
+        f"- Epoch and thresholds chosen on the `{card.get('validation_split', 'val')}` split "
+        "(`train-segmenter --val-split`; model_card.json → threshold_calibration_val).",
         "- Labels: the simulator's artefact mask (one instance per slice; needle-free slices have none).",
         "- The test split draws gauges, angles to B0, TR, flip angle, bandwidths, noise, thickness and phantom "
         "textures from ranges training never sees (see model_card.json → splits and docs/segmentation.md).", "",
@@ -198,7 +204,7 @@ def main(args: argparse.Namespace) -> int:
         cache = Path(args.cache_dir)
     t0 = time.perf_counter()
     train_ds = cached_set("train", n_train, cache, workers=args.workers, progress=progress)
-    val_ds = cached_set("val", n_val, cache, workers=args.workers, progress=progress)
+    val_ds = cached_set(args.val_split, n_val, cache, workers=args.workers, progress=progress)
     test_ds = cached_set("test", n_test, cache, workers=args.workers, progress=progress)
     t_data = time.perf_counter() - t0
     if args.recalibrate:
@@ -234,7 +240,8 @@ def main(args: argparse.Namespace) -> int:
 def _finish(args: argparse.Namespace, model: NeedleUNet, training: dict[str, object] | None,
             channels: tuple[int, ...], out: Path, cache: Path, train_ds: SyntheticSet, val_ds: SyntheticSet,
             test_ds: SyntheticSet, t_data: float, best_epoch: object) -> int:
-    """Calibrate on val, write the weights, evaluate val and test (model and baseline), write the card."""
+    """Calibrate on the validation split (``--val-split``), write the weights, evaluate it and test (model and
+    baseline), write the card; the card's ``scores["val"]`` are on that split."""
     n_train, n_val, n_test = len(train_ds), len(val_ds), len(test_ds)
     kind_thresholds, kind_areas, calibration = calibrate_thresholds(NeedleSegmenter(model), val_ds)
     weights = save_weights(out / "needle_unet.pt", model, kind_thresholds=kind_thresholds,
@@ -250,13 +257,13 @@ def _finish(args: argparse.Namespace, model: NeedleUNet, training: dict[str, obj
             "classical": evaluate_segmenter(ClassicalSegmenter(), list(ds.images), ds.kinds,
                                             list(ds.masks)).summary(),
         }
-    for split, ds in (("train", train_ds), ("val", val_ds), ("test", test_ds)):
+    for split, ds in (("train", train_ds), (args.val_split, val_ds), ("test", test_ds)):
         (cache / f"{split}_{len(ds)}_coco.json").write_text(json.dumps(ds.to_coco()))
     card: dict[str, object] = {
         "file": weights.name, "file_bytes": weights.stat().st_size, "channels": list(channels),
         "n_parameters": count_parameters(model), "threshold": seg.kind_thresholds or seg.threshold,
         "min_area_px": seg.kind_min_area_px or seg.min_area_px,
-        "threshold_calibration_val": calibration, "group_px": seg.group_px,
+        "threshold_calibration_val": calibration, "validation_split": args.val_split, "group_px": seg.group_px,
         "data": {"train": n_train, "val": n_val, "test": n_test, "generation_s": round(t_data, 1),
                  "kinds_train": {k: train_ds.kinds.count(k) for k in ("axial", "refined")},
                  "needle_free_train": int(sum(1 for m in train_ds.masks if not m.any()))},

@@ -141,6 +141,28 @@ def test_test_split_draws_from_ranges_training_never_sees() -> None:
     assert any(lo <= float(s.meta["theta_deg"]) <= hi for lo, hi in te.theta_deg)  # type: ignore[arg-type]
 
 
+def test_calibration_split_never_touches_the_test_ranges_and_leaves_the_training_distribution() -> None:
+    """``calib`` picks the epoch and thresholds: nothing of it may overlap test (else the choice looks at test),
+    and each parameter reaches outside the training ranges (else it is "val" again)."""
+    tr, ca, te = SPLITS["train"], SPLITS["calib"], SPLITS["test"]
+    assert not set(ca.gauges) & set(te.gauges) and set(ca.gauges) - set(tr.gauges)
+
+    def overlaps(a: tuple[tuple[float, float], ...], b: tuple[tuple[float, float], ...]) -> bool:
+        return any(lo1 < hi2 and lo2 < hi1 for lo1, hi1 in a for lo2, hi2 in b)
+
+    def covered(lo: float, hi: float, by: tuple[tuple[float, float], ...]) -> bool:
+        return any(blo <= lo and hi <= bhi for blo, bhi in by)
+
+    for name in ("theta_deg", "TR_ms", "flip_deg", "bandwidth_hz_per_px", "noise_sigma", "thickness_mm"):
+        assert not overlaps(getattr(ca, name), getattr(te, name)), name
+        assert not all(covered(lo, hi, getattr(tr, name)) for lo, hi in getattr(ca, name)), name
+    seeds = (tr.phantom_seeds, SPLITS["val"].phantom_seeds, te.phantom_seeds)
+    assert all(ca.phantom_seeds[1] <= lo or hi <= ca.phantom_seeds[0] for lo, hi in seeds)
+    s = generate_slice("calib", 5)
+    assert s.meta["split"] == "calib" and int(s.meta["gauge"]) in ca.gauges  # type: ignore[call-overload]
+    assert not np.array_equal(s.image, generate_slice("val", 5).image)
+
+
 def test_set_round_trips_and_exports_coco(slices: dict[int, SyntheticSlice], tmp_path: Path) -> None:
     items = [slices[i] for i in (NEEDLE_FREE, REFINED, AXIAL)]
     ds = SyntheticSet(images=np.stack([s.image for s in items]), masks=np.stack([s.mask for s in items]),

@@ -54,6 +54,20 @@ def test_train_segmenter_smoke_writes_loadable_weights_and_a_model_card(tmp_path
     assert len(coco["images"]) == 8 and {c["name"] for c in coco["categories"]} == {"axial", "refined"}
 
 
+def test_train_segmenter_can_calibrate_on_the_calibration_split(tmp_path: Path) -> None:
+    """``--val-split calib`` generates and uses that split for the thresholds, and the card says so."""
+    out = tmp_path / "models"
+    rc = cli_main(["train-segmenter", "--smoke", "--val-split", "calib", "--out", str(out), "--cache-dir",
+                   str(tmp_path / "cache"), "--workers", "1", "--threads", "1", "--no-progress"])
+    assert rc == 0
+    card = json.loads((out / "model_card.json").read_text())
+    assert card["validation_split"] == "calib" and card["data"]["val"] == 8
+    calib = json.loads((tmp_path / "cache" / "smoke" / "calib_8_coco.json").read_text())
+    assert {im["meta"]["split"] for im in calib["images"]} == {"calib"}
+    assert not (tmp_path / "cache" / "smoke" / "val_8_coco.json").exists()
+    assert "`calib` split" in (out / "MODEL_CARD.md").read_text()
+
+
 @pytest.mark.parametrize("bad", [["--crop", "30"]])
 def test_bad_training_options_are_refused(tmp_path: Path, bad: list[str]) -> None:
     ds = generate_set("train", 2, progress=False)

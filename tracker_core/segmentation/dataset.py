@@ -87,12 +87,23 @@ SPLITS: dict[str, SplitRanges] = {
         TR_ms=((4.0, 4.8),), flip_deg=((50.0, 65.0),), bandwidth_hz_per_px=((450.0, 650.0), (1300.0, 1500.0)),
         noise_sigma=((9.0, 13.0),), thickness_mm=((3.0, 4.0), (6.5, 8.0)), spacing_mm=((1.25, 1.75),),
         phantom_seeds=(5000, 6000)),
+    # Calibration (optional, ``train-segmenter --val-split calib``): picks the epoch and the per-kind threshold and
+    # minimum area without looking at test and without the in-distribution bias of "val". Each parameter is drawn
+    # from the training ranges widened by bands that neither training nor test uses (gauges 10 and 21, 10–20° to
+    # B0, shorter and longer TR, lower and higher flip, narrower and wider bandwidth, less and more noise, thinner
+    # and thicker slices), so the choice is made on data off the training distribution; nothing overlaps test.
+    "calib": SplitRanges(
+        gauges=(10, 12, 16, 20, 21), theta_deg=((10.0, 20.0), (30.0, 60.0), (72.0, 90.0)), field_T=(1.5, 3.0),
+        TR_ms=((2.5, 4.0), (4.8, 5.6)), flip_deg=((25.0, 50.0), (65.0, 75.0)),
+        bandwidth_hz_per_px=((400.0, 450.0), (650.0, 1300.0), (1500.0, 1600.0)),
+        noise_sigma=((1.0, 9.0), (13.0, 17.0)), thickness_mm=((2.5, 3.0), (4.0, 6.5), (8.0, 9.0)),
+        spacing_mm=((1.25, 1.75),), phantom_seeds=(6000, 7000)),
 }
 
 #: Bumped whenever the generator's output changes, so cached sets of an older generator are not reused.
 DATASET_VERSION = 2
 #: Seed offset per split so no two splits share a random stream.
-SPLIT_SEED: dict[str, int] = {"train": 11, "val": 22, "test": 33}
+SPLIT_SEED: dict[str, int] = {"train": 11, "val": 22, "test": 33, "calib": 44}
 SHAPE = (192, 192)
 #: Slices per phantom texture (consecutive indices).
 PHANTOM_BLOCK = 25
