@@ -140,6 +140,12 @@ TRAINING_NOTE = ("Loss BCE + soft Dice per kind; AdamW with warm-up + cosine dec
                  "needle-biased random crops and gamma as augmentation. Full history in model_card.json.")
 
 
+def _epoch_split(card: dict[str, object]) -> str:
+    """The split that picked the last training stage's epoch (``val`` before the option existed)."""
+    tr = card.get("training")
+    return str(tr.get("validation_split", "val")) if isinstance(tr, dict) else "val"
+
+
 def _card_md(card: dict[str, object]) -> str:
     s = card["scores"]
     assert isinstance(s, dict)
@@ -157,8 +163,9 @@ def _card_md(card: dict[str, object]) -> str:
         f"- Training: {_training_line(card.get('training'))}", "",
         "## Data (all synthetic, from tracker_core.mrsim; no real scans)", "",
         f"- Slices: {card['data']}",
-        f"- Epoch and thresholds chosen on the `{card.get('validation_split', 'val')}` split "
-        "(`train-segmenter --val-split`; model_card.json → threshold_calibration_val).",
+        f"- Best epoch chosen on the `{_epoch_split(card)}` split, the per-kind threshold and minimum area on the "
+        f"`{card.get('validation_split', 'val')}` split (`train-segmenter --val-split`; model_card.json → "
+        "threshold_calibration_val).",
         "- Labels: the simulator's artefact mask (one instance per slice; needle-free slices have none).",
         "- The test split draws gauges, angles to B0, TR, flip angle, bandwidths, noise, thickness and phantom "
         "textures from ranges training never sees (see model_card.json → splits and docs/segmentation.md).", "",
@@ -229,7 +236,7 @@ def main(args: argparse.Namespace) -> int:
                 "seconds": round(result.seconds, 1),
                 "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()
                            if k != "init_state"},
-                "initialised_from": args.init, "previous_training": previous,
+                "initialised_from": args.init, "previous_training": previous, "validation_split": args.val_split,
                 "history": result.history, "loss": "BCE + soft Dice (per kind, pooled over the batch)",
                 "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
                 "augmentation": "flips, transposes, crops, gamma"}

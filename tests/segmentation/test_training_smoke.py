@@ -65,7 +65,16 @@ def test_train_segmenter_can_calibrate_on_the_calibration_split(tmp_path: Path) 
     calib = json.loads((tmp_path / "cache" / "smoke" / "calib_8_coco.json").read_text())
     assert {im["meta"]["split"] for im in calib["images"]} == {"calib"}
     assert not (tmp_path / "cache" / "smoke" / "val_8_coco.json").exists()
-    assert "`calib` split" in (out / "MODEL_CARD.md").read_text()
+    assert card["training"]["validation_split"] == "calib"
+    assert "epoch chosen on the `calib` split, the per-kind threshold and minimum area on the `calib` split" in (
+        out / "MODEL_CARD.md").read_text()
+    # Re-calibrated on "val": the thresholds' split changes, the epoch's (the training record's) does not.
+    rc = cli_main(["train-segmenter", "--smoke", "--recalibrate", str(out / "needle_unet.pt"), "--out",
+                   str(tmp_path / "recal"), "--cache-dir", str(tmp_path / "cache"), "--workers", "1", "--threads", "1",
+                   "--no-progress"])
+    assert rc == 0
+    assert "epoch chosen on the `calib` split, the per-kind threshold and minimum area on the `val` split" in (
+        tmp_path / "recal" / "MODEL_CARD.md").read_text()
 
 
 @pytest.mark.parametrize("bad", [["--crop", "30"]])
