@@ -108,6 +108,10 @@ class ProcedureConfig:
     max_consecutive_holds: int = 12
     max_retractions: int = 4
     motion_timeout_s: float = 90.0
+    supply_min_kPa: float | None = None
+    """The lowest pneumatic supply (``JOINT_STATE.supply_kPa``) the steppers are moved at; None: 90 % of the robot
+    model's nominal supply (``stepper.supply_nominal_kPa``). Below it a motion is refused before it starts, one under
+    way is STOPped and the procedure ends (its step counts are doubtful), and tracking ends safely."""
     acquisition_s: float = 0.289
     """Duration of one 2D acquisition; a frame whose acquisition began before the last motion ended is not used."""
     scanner_clock_offset_s: float = 0.0
@@ -319,6 +323,17 @@ class _Links:
     scanner_info: dict[str, Any]
 
 
+class SupplyPressureLow(RobotError):  # noqa: N818 (a robot fault, like RobotRefused)
+    """The robot's pneumatic supply is below ``ProcedureConfig.supply_min_kPa``: its steppers lose steps.
+
+    ``during_motion``: the drop was seen while (or as) the robot moved, so its step counts since are doubtful."""
+
+    def __init__(self, supply_kPa: float, min_kPa: float, *, during_motion: bool) -> None:
+        self.supply_kPa, self.min_kPa, self.during_motion = supply_kPa, min_kPa, during_motion
+        what = "during a motion (STOPPED; its step counts are doubtful)" if during_motion else "no motion started"
+        super().__init__(f"robot supply pressure {supply_kPa:.0f} kPa is below the {min_kPa:.0f} kPa minimum, {what}")
+
+
 class BiopsyProcedure:
     """The procedure behind the worker (see the module docstring)."""
 
@@ -402,6 +417,12 @@ class BiopsyProcedure:
             raise RequestError(f"{request.kind} is not handled by the biopsy procedure")
         try:
             handler(request, ctx)
+        except SupplyPressureLow as exc:
+            if exc.during_motion or ctx.state is State.TRACKING:
+                self._end_safely(ctx, "robot", str(exc))
+            else:
+                self._fault(ctx, "robot", f"{request.kind}: {exc}", fatal=False)
+            raise RequestError(f"robot: {exc}") from exc
         except ScannerError as exc:
             self._fault(ctx, "scanner", f"{request.kind}: {exc}", fatal=ctx.state is State.TRACKING)
             raise RequestError(f"scanner: {exc}") from exc
@@ -414,6 +435,8 @@ class BiopsyProcedure:
             return False
         try:
             return self._tracking_step(ctx)
+        except SupplyPressureLow as exc:
+            self._end_safely(ctx, "robot", str(exc))
         except ScannerError as exc:
             self._end_safely(ctx, "scanner", f"scanner link lost while tracking: {exc}")
         except RobotRefused as exc:
@@ -573,12 +596,14 @@ class BiopsyProcedure:
     def _on_Move(self, req: rq.Move, ctx: WorkerContext) -> None:
         links = self._need_links()
         assert self.plan_steps is not None
+        self._require_supply()
         links.robot.set_state("MOVE_TO_TARGET")  # the controller moves the guide to the accepted target
         js = self._wait_motion(ctx)
         # The controller's own IK may park the guide elsewhere on the same needle line; the console's plan
         # (which fixed the insertion depth) is the one to follow.
         want = [*self.plan_steps[:-1], int(js.q[-1])]
         if list(js.q) != want:
+            self._require_supply()
             links.robot.move_joints(want)
             self._wait_motion(ctx)
         ctx.set_state(State.ALIGNED, "needle guide at the planned pose")
@@ -653,6 +678,7 @@ class BiopsyProcedure:
         if not links.robot.link_ok:
             self._end_safely(ctx, "robot", "robot controller silent (watchdog)")
             return True
+        self._require_supply()
         if not c.closed_loop:
             return self._open_loop_step(ctx)
         first = self._next_frame(ctx)
@@ -1203,6 +1229,7 @@ class BiopsyProcedure:
             js = links.robot.joint_state
             if js is not None:
                 sp[-1] = int(js.q[-1])  # the insertion joint stays where the retraction left it
+            self._require_supply()
             links.robot.move_joints(sp)
             self._wait_motion(ctx)
             self._window.clear()  # the needle line changed
@@ -1337,6 +1364,7 @@ class BiopsyProcedure:
 
     def _insert(self, depth_mm: float) -> None:
         """INSERT_ (negative: retract), counted on the insertion odometer the tracker's tip check relies on."""
+        self._require_supply()
         self._need_links().robot.insert(depth_mm)
         self._inserted_mm += depth_mm
 
@@ -1347,10 +1375,33 @@ class BiopsyProcedure:
         start = links.robot.joint_state
         if start is not None:
             self._publish_joints(ctx, start, moving=True)
-        js = links.robot.wait_until_idle(timeout_s=self.config.motion_timeout_s)
+        low = self.supply_min_kPa
+        t0 = time.time()
+        # Idle again, or the supply fell below the minimum while it moved (then STOP at once).
+        js = links.robot.wait_for_joint_state(
+            lambda s: s.received_at > t0 and (not s.moving or s.supply_kPa < low),
+            timeout_s=self.config.motion_timeout_s)
+        if js.supply_kPa < low:
+            if js.moving:
+                links.robot.set_state("STOP")
+            self._motion_end = time.time()
+            self._publish_joints(ctx, js, moving=js.moving)
+            raise SupplyPressureLow(js.supply_kPa, low, during_motion=True)
         self._motion_end = time.time()
         self._publish_joints(ctx, js, moving=js.moving)
         return js
+
+    @property
+    def supply_min_kPa(self) -> float:
+        """The supply below which the robot is not moved (``ProcedureConfig.supply_min_kPa``)."""
+        c = self.config.supply_min_kPa
+        return 0.9 * self.model_config.stepper.supply_nominal_kPa if c is None else float(c)
+
+    def _require_supply(self) -> None:
+        """Raise SupplyPressureLow if the newest JOINT_STATE's supply is below the minimum (before a motion)."""
+        js = self._need_links().robot.joint_state
+        if js is not None and js.supply_kPa < self.supply_min_kPa:
+            raise SupplyPressureLow(js.supply_kPa, self.supply_min_kPa, during_motion=False)
 
     def _publish_joints(self, ctx: WorkerContext, js: JointState, *, moving: bool) -> None:
         guide = tip = None

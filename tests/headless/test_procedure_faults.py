@@ -57,3 +57,53 @@ def test_robot_going_silent_is_caught_by_the_watchdog(tmp_path, classical_segmen
     _assert_ended_safely(report, records, ("robot",))
     faults = [r for r in records if r["event"] == "Fault" and r["source"] == "robot"]
     assert faults, "the robot fault is logged"
+
+
+def _after_fault(records, words):
+    """The records after the first robot Fault whose reason contains all ``words``."""
+    i = next(k for k, r in enumerate(records) if r["event"] == "Fault" and r["source"] == "robot"
+             and all(w in r["reason"] for w in words))
+    return records[i + 1:]
+
+
+def test_a_pressure_drop_while_tracking_stops_the_robot_and_ends_safely(tmp_path, classical_segmenter):
+    """The supply falls to 200 kPa (below the racks' hold pressure) as tracking starts and stays there: the first
+    JOINT_STATE that shows it ends the procedure, whether it came before a motion or during one, and nothing moves
+    after the fault."""
+    report, records = _run(tmp_path, classical_segmenter, FaultSpec("pressure_drop", after_state="tracking",
+                                               params={"supply_kPa": 200.0, "duration_s": 60.0}))
+    _assert_ended_safely(report, records, ("supply pressure 200 kPa", "below the 585 kPa minimum"))
+    assert report["robot_state_at_end"] in ("STOP", "EMERGENCY")
+    after = _after_fault(records, ("supply pressure 200 kPa",))
+    assert not [r for r in after if r["event"] == "JointState" and r["moving"]], "no motion after the fault"
+
+
+def test_a_pressure_drop_during_an_insertion_step_stops_it(tmp_path):
+    """The supply falls after the first estimate (the shipped segmenter: the classical one finds no needle here),
+    as the loop commands its next insertion step: the procedure ends, and nothing moves after the fault."""
+    report, records = _run(tmp_path, None, FaultSpec("pressure_drop", after_update=1,
+                                               params={"supply_kPa": 400.0, "duration_s": 60.0}))
+    _assert_ended_safely(report, records, ("supply pressure 400 kPa",))
+    assert report["robot_state_at_end"] in ("STOP", "EMERGENCY")
+    after = _after_fault(records, ("supply pressure 400 kPa",))
+    assert not [r for r in after if r["event"] == "JointState" and r["moving"]], "no motion after the fault"
+
+
+def test_no_motion_starts_while_the_supply_is_below_the_minimum(tmp_path, classical_segmenter):
+    """A minimum above the supply the controller reports (650 kPa nominal): the move to the target is refused
+    before it starts, with the reason; the procedure is not aborted (nothing moved, nothing is doubtful) and the
+    robot stands where it was."""
+    sc = Scenario(seed=3, **FAST)
+    log = tmp_path / "proc.jsonl"
+    rep = run_trial(sc, segmenter=classical_segmenter, procedure_overrides={"supply_min_kPa": 700.0},
+                    log_path=log).report
+    records = read_log(log)
+    assert rep["reached_target"] is False and rep["final_state"] == "planned", rep
+    assert rep["outcome"].startswith("aborted: Move: robot: robot supply pressure 650 kPa is below the 700 kPa "
+                                     "minimum, no motion started"), rep["outcome"]
+    refused = [r for r in records if r["event"] == "RequestRefused"]
+    assert refused and refused[-1]["request"] == "Move", refused
+    faults = [r for r in records if r["event"] == "Fault" and "supply pressure" in r["reason"]]
+    assert faults and faults[0]["fatal"] is False
+    assert not [r for r in records if r["event"] == "JointState" and r["moving"]], "nothing moved"
+    assert rep["truth_q_real_steps"] == rep["truth_q_believed_steps"], rep
