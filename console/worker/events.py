@@ -127,6 +127,8 @@ class JointState(Event):
     """What the controller believes (step counting)."""
     moving: bool
     supply_kPa: float
+    supply_min_kPa: float | None = None
+    """The supply below which the procedure moves nothing (``ProcedureConfig.supply_min_kPa``), when known."""
     needle_entry_patient: list[float] | None = None
     """Needle-guide tip from forward kinematics of ``q_steps`` (patient LPS mm), once registered."""
     needle_tip_patient: list[float] | None = None

@@ -1410,6 +1410,7 @@ class BiopsyProcedure:
             guide = transform_points(self.T_patient_robot, self.robot_model.guide_pose(q)[:3, 3]).tolist()
             tip = transform_points(self.T_patient_robot, self.robot_model.needle_tip(q)).tolist()
         ctx.publish(ev.JointState(q_steps=list(js.q), moving=moving, supply_kPa=js.supply_kPa,
+                                  supply_min_kPa=self.supply_min_kPa,
                                   needle_entry_patient=guide, needle_tip_patient=tip, insertion_mm=float(q[-1])))
 
     def _believed_needle(self) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -221,3 +221,19 @@ def test_a_tracking_click_is_acknowledged_at_once_and_says_when_it_waits_for_the
         click(panel.start)
         assert "Resume tracking requested" in panel.ack.content
         assert "after the needle" not in panel.ack.content
+
+
+def test_the_robot_panel_flags_a_supply_below_the_procedures_minimum() -> None:
+    """The joint-state card shows the supply; below the minimum the procedure moves at, it says so in red (the
+    events' sequence numbers as the worker would give them, past the double's own)."""
+    from console.worker import events as ev
+
+    with _tracking(1e-4) as (a, _, _):
+        a.model.on_event(ev.JointState(seq=10**6, q_steps=[0, 0, 0, 0, 0], moving=False, supply_kPa=650.0,
+                                       supply_min_kPa=585.0))
+        a.refresh()
+        assert "650 kPa" in a.robot_panel.info.content and "LOW" not in a.robot_panel.info.content
+        a.model.on_event(ev.JointState(seq=10**6 + 1, q_steps=[0, 0, 0, 0, 0], moving=False, supply_kPa=400.0,
+                                       supply_min_kPa=585.0))
+        a.refresh()
+        assert "400 kPa: LOW" in a.robot_panel.info.content and "no motion below 585 kPa" in a.robot_panel.info.content
