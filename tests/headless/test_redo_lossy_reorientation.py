@@ -20,7 +20,11 @@ REDO = "re-orient again in place"
 def _run(seed: int, **overrides: Any) -> dict[str, Any]:
     """Twelve pitch steps lost while aligning (the line misses, and the loop retracts and re-orients once the needle
     is deep enough), then two more lost by the next pitch motion, the re-orientation: its line still misses, by
-    less than the tolerance widened by the axis uncertainty over the depth to go but more than the tolerance."""
+    less than the tolerance widened by the axis uncertainty over the depth to go but more than the tolerance. The
+    deferral of a retraction on a shallow needle (``min_retract_depth_mm``; tests/headless/test_deferred_retraction.py)
+    is off: where the loop's timing left the needle under 38 mm when the redo was due, it had turned the redo into an
+    insertion step (a CI run under load), so the redo would not be seen on the needle the re-orientation left."""
+    overrides = {"min_retract_depth_mm": 0.0, **overrides}
     sc = Scenario(seed=seed, step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0,
                   target_tolerance_mm=TOL, max_time_s=200.0,
                   faults=(FaultSpec("skip", after_state="planned", params={"joint": "pitch", "steps": 12}),
@@ -61,7 +65,7 @@ def test_a_reorientation_that_lost_steps_is_redone_in_place_before_any_insertion
             t = trace[i]
             if t["kind"] != "correction" or t["action"] == "hold":
                 continue
-            if REDO not in t["reason"]:
+            if REDO not in t["reason"] or t["reason"].startswith("retraction deferred"):
                 break
             redo.append(i)
         if not redo:
