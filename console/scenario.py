@@ -38,6 +38,8 @@ class FaultSpec:
     """Inject after this many tracking updates (needle estimates)."""
     after_state: str | None = None
     """Inject when the worker enters this state (e.g. ``aligned``)."""
+    in_motion: bool = False
+    """Once the trigger above is met, wait for the next robot motion and inject as it starts (the command sent)."""
     params: dict[str, Any] = field(default_factory=dict)
     """Kind-specific: ``joint``/``steps`` (skip), ``supply_kPa``/``duration_s``/``joints`` (pressure_drop),
     ``count`` (drop_frames), ``duration_s`` (robot_disconnect)."""
@@ -190,8 +192,12 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
             after_update = au
         else:
             after_state = str(f["after_state"])
-        params = {k: v for k, v in f.items() if k not in ("kind", *WHEN_KEYS)}
-        out.append(FaultSpec(kind=kind, after_update=after_update, after_state=after_state, params=params))
+        in_motion = f.get("in_motion", False)
+        if not isinstance(in_motion, bool):
+            raise ScenarioError(f"{where}: in_motion must be true or false, got {in_motion!r}")
+        params = {k: v for k, v in f.items() if k not in ("kind", "in_motion", *WHEN_KEYS)}
+        out.append(FaultSpec(kind=kind, after_update=after_update, after_state=after_state, in_motion=in_motion,
+                             params=params))
     kw["faults"] = tuple(out)
     return Scenario(**kw)
 

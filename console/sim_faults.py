@@ -22,13 +22,15 @@ log = logging.getLogger(__name__)
 
 
 class FaultInjector:
-    """Worker subscriber: fires each fault once, when its trigger (update count or state) is met."""
+    """Worker subscriber: fires each fault once, when its trigger (update count or state) is met; an ``in_motion``
+    fault is then armed and fires at the next motion's start (the worker's JointState event with ``moving``)."""
 
     def __init__(self, sim: Any, faults: tuple[FaultSpec, ...]) -> None:
         self.sim = sim
         self.pending = list(faults)
         self.fired: list[FaultSpec] = []
         self.n_updates = 0
+        self.armed: list[FaultSpec] = []
         self._lock = threading.Lock()
 
     def __call__(self, event: ev.Event) -> None:
@@ -41,6 +43,12 @@ class FaultInjector:
                    or (f.after_state is not None and state == f.after_state)]
             for f in due:
                 self.pending.remove(f)
+            if isinstance(event, ev.JointState) and event.moving:
+                due = [f for f in due if not f.in_motion] + self.armed
+                self.armed = []
+            else:
+                self.armed += [f for f in due if f.in_motion]
+                due = [f for f in due if not f.in_motion]
         for f in due:
             log.info("injecting simulated fault %s %s", f.kind, f.params)
             self.inject(f)

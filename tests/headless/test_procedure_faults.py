@@ -78,15 +78,23 @@ def test_a_pressure_drop_while_tracking_stops_the_robot_and_ends_safely(tmp_path
     assert not [r for r in after if r["event"] == "JointState" and r["moving"]], "no motion after the fault"
 
 
-def test_a_pressure_drop_during_an_insertion_step_stops_it(tmp_path):
-    """The supply falls after the first estimate (the shipped segmenter: the classical one finds no needle here),
-    as the loop commands its next insertion step: the procedure ends, and nothing moves after the fault."""
-    report, records = _run(tmp_path, None, FaultSpec("pressure_drop", after_update=1,
-                                               params={"supply_kPa": 400.0, "duration_s": 60.0}))
-    _assert_ended_safely(report, records, ("supply pressure 400 kPa",))
+def test_a_pressure_drop_during_a_motion_stops_it_at_once(tmp_path):
+    """The supply falls as the first motion of the tracking loop starts (its command already sent, so the check
+    before a motion passed; the shipped segmenter, since the classical one finds no needle here). Loaded joints
+    step at 20 Hz, so a 5 mm insertion step takes a second: the first JOINT_STATE that shows the drop still shows
+    the robot moving, and it is STOPped there, not at the motion's end; the procedure ends, nothing moves after."""
+    sc = Scenario(seed=3, faults=(FaultSpec("pressure_drop", after_state="tracking", in_motion=True,
+                                            params={"supply_kPa": 400.0, "duration_s": 60.0}),),
+                  **{**FAST, "step_rate_loaded_hz": 20.0})
+    log = tmp_path / "proc.jsonl"
+    report = run_trial(sc, procedure_overrides={"frame_timeout_s": 2.0}, log_path=log).report
+    records = read_log(log)
+    _assert_ended_safely(report, records, ("supply pressure 400 kPa is below the 585 kPa minimum, during a motion",))
     assert report["robot_state_at_end"] in ("STOP", "EMERGENCY")
-    after = _after_fault(records, ("supply pressure 400 kPa",))
-    assert not [r for r in after if r["event"] == "JointState" and r["moving"]], "no motion after the fault"
+    i = next(k for k, r in enumerate(records) if r["event"] == "Fault" and "supply pressure" in r["reason"])
+    joints = [r for r in records[:i] if r["event"] == "JointState"]
+    assert joints[-1]["moving"] and joints[-2]["moving"], joints[-2:]  # the motion's start, and the drop seen
+    assert not [r for r in records[i + 1:] if r["event"] == "JointState" and r["moving"]], "no motion after it"
 
 
 def test_no_motion_starts_while_the_supply_is_below_the_minimum(tmp_path, classical_segmenter):

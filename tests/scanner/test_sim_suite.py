@@ -68,6 +68,14 @@ def test_scenario_settings_and_errors(tmp_path: Path) -> None:
     p.write_text("{")
     with pytest.raises(ScenarioError, match="not valid JSON"):
         load_scenario(p)
+    fault = {"kind": "pressure_drop", "after_state": "tracking", "supply_kPa": 400, "duration_s": 5}
+    p.write_text(json.dumps({"faults": [{**fault, "in_motion": True}, fault]}))
+    armed, plain = load_scenario(p).faults
+    assert armed.in_motion and not plain.in_motion
+    assert armed.params == plain.params == {"supply_kPa": 400, "duration_s": 5}  # in_motion is not a parameter
+    p.write_text(json.dumps({"faults": [{**fault, "in_motion": "yes"}]}))
+    with pytest.raises(ScenarioError, match=r"faults\[0\]: in_motion must be true or false"):
+        load_scenario(p)
 
 
 def test_sim_world_command_serves_and_writes_its_certificate(tmp_path: Path) -> None:
