@@ -237,7 +237,8 @@ def main(args: argparse.Namespace) -> int:
                 "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()
                            if k != "init_state"},
                 "initialised_from": args.init, "previous_training": previous, "validation_split": args.val_split,
-                "history": result.history, "loss": "BCE + soft Dice (per kind, pooled over the batch)",
+                "history": result.history, "loss": ("BCE + soft Dice (per slice, averaged)" if cfg.dice_per_image
+                         else "BCE + soft Dice (per kind, pooled over the batch)"),
                 "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
                 "augmentation": "flips, transposes, crops, gamma"}
     return _finish(args, result.model, training, channels, out, cache, train_ds, val_ds, test_ds, t_data,
