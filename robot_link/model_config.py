@@ -77,6 +77,13 @@ class StepperSpec:
     skip_prob_max: float
     skip_pressure_min_kPa: float
     rack_hold_min_kPa: float
+    supply_min_kPa: float | None = None
+    """The lowest supply (kPa) at which this robot's steppers are trusted to move (optional in the TOML)."""
+
+    @property
+    def motion_supply_min_kPa(self) -> float:
+        """``supply_min_kPa`` if the robot file gives it, else 90 % of ``supply_nominal_kPa``."""
+        return 0.9 * self.supply_nominal_kPa if self.supply_min_kPa is None else self.supply_min_kPa
 
     def skip_probability(self, supply_kPa: float) -> float:
         """Probability that one commanded step is lost at this supply pressure (linear ramp)."""
@@ -235,7 +242,14 @@ def load_robot_config(path: str | Path = DEFAULT_ROBOT_CONFIG) -> RobotModelConf
             raise _err(p, f"stepper.{k}", f"must be a probability in [0, 1], got {vals[k]}")
     if not vals["skip_pressure_min_kPa"] < vals["supply_nominal_kPa"]:
         raise _err(p, "stepper.skip_pressure_min_kPa", "must be below stepper.supply_nominal_kPa")
-    stepper = StepperSpec(**vals)
+    supply_min: float | None = None
+    if "supply_min_kPa" in st:
+        supply_min = _float(p, st, "supply_min_kPa", "stepper.supply_min_kPa")
+        if not 0.0 < supply_min <= vals["supply_nominal_kPa"]:
+            raise _err(p, "stepper.supply_min_kPa",
+                       f"must be > 0 and at most stepper.supply_nominal_kPa ({vals['supply_nominal_kPa']}), "
+                       f"got {supply_min}")
+    stepper = StepperSpec(**vals, supply_min_kPa=supply_min)
 
     fid = _get(p, data, "fiducials", "fiducials")
     pts = np.asarray(_get(p, fid, "positions_mm", "fiducials.positions_mm"), dtype=np.float64)

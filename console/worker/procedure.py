@@ -109,9 +109,10 @@ class ProcedureConfig:
     max_retractions: int = 4
     motion_timeout_s: float = 90.0
     supply_min_kPa: float | None = None
-    """The lowest pneumatic supply (``JOINT_STATE.supply_kPa``) the steppers are moved at; None: 90 % of the robot
-    model's nominal supply (``stepper.supply_nominal_kPa``). Below it a motion is refused before it starts, one under
-    way is STOPped and the procedure ends (its step counts are doubtful), and tracking ends safely."""
+    """The lowest pneumatic supply (``JOINT_STATE.supply_kPa``) the steppers are moved at; None: the robot model's
+    ``stepper.supply_min_kPa``, or 90 % of its ``stepper.supply_nominal_kPa`` where the file gives none. Below it a
+    motion is refused before it starts, one under way is STOPped and the procedure ends (its step counts are
+    doubtful), and tracking ends safely."""
     acquisition_s: float = 0.289
     """Duration of one 2D acquisition; a frame whose acquisition began before the last motion ended is not used."""
     scanner_clock_offset_s: float = 0.0
@@ -1393,9 +1394,9 @@ class BiopsyProcedure:
 
     @property
     def supply_min_kPa(self) -> float:
-        """The supply below which the robot is not moved (``ProcedureConfig.supply_min_kPa``)."""
+        """The supply below which the robot is not moved (``ProcedureConfig.supply_min_kPa``, else the model's)."""
         c = self.config.supply_min_kPa
-        return 0.9 * self.model_config.stepper.supply_nominal_kPa if c is None else float(c)
+        return self.model_config.stepper.motion_supply_min_kPa if c is None else float(c)
 
     def _require_supply(self) -> None:
         """Raise SupplyPressureLow if the newest JOINT_STATE's supply is below the minimum (before a motion)."""

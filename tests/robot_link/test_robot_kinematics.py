@@ -32,6 +32,7 @@ def test_shipped_config_is_labelled_a_model_and_matches_the_contract_table() -> 
     assert ROBOT.max_steps[0] == 200 and ROBOT.min_steps[3] == -60
     assert cfg.stepper.step_rate_loaded_hz == 8.0 and cfg.stepper.step_rate_unloaded_hz == 30.0
     assert cfg.stepper.skip_probability(cfg.stepper.supply_nominal_kPa) == 0.0
+    assert cfg.stepper.supply_min_kPa == cfg.stepper.motion_supply_min_kPa == 585.0
     assert cfg.stepper.skip_probability(cfg.stepper.skip_pressure_min_kPa) == cfg.stepper.skip_prob_max
 
 
@@ -50,6 +51,8 @@ def _write(tmp_path: Path, text: str) -> Path:
         ('unit = "deg"', 'unit = "mm"', "joints[3].unit"),
         ("[17.0, 35.0, 18.0]", "[30.0, 15.0, 5.0]", "fiducials.positions_mm"),
         ("standoff_mm = 3.0", "", "guide.standoff_mm"),
+        ("supply_min_kPa = 585.0", "supply_min_kPa = 700.0", "stepper.supply_min_kPa"),
+        ("supply_min_kPa = 585.0", 'supply_min_kPa = "low"', "stepper.supply_min_kPa"),
     ],
 )
 def test_bad_config_names_the_file_and_field(tmp_path: Path, old: str, new: str, field: str) -> None:
@@ -59,6 +62,16 @@ def test_bad_config_names_the_file_and_field(tmp_path: Path, old: str, new: str,
     with pytest.raises(RobotConfigError) as ei:
         load_robot_config(p)
     assert str(p) in str(ei.value) and field in str(ei.value)
+
+
+def test_motion_supply_minimum_defaults_to_90_percent_of_nominal(tmp_path: Path) -> None:
+    text = DEFAULT_ROBOT_CONFIG.read_text()
+    assert "supply_min_kPa = 585.0" in text
+    cfg = load_robot_config(_write(tmp_path, text.replace("supply_min_kPa = 585.0", "").replace(
+        "supply_nominal_kPa = 650.0", "supply_nominal_kPa = 500.0")))
+    assert cfg.stepper.supply_min_kPa is None and cfg.stepper.motion_supply_min_kPa == pytest.approx(450.0)
+    cfg = load_robot_config(_write(tmp_path, text.replace("supply_min_kPa = 585.0", "supply_min_kPa = 400.0")))
+    assert cfg.stepper.motion_supply_min_kPa == 400.0
 
 
 def test_missing_config_file_is_a_clear_error(tmp_path: Path) -> None:
