@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "other textures) or 'calib' (the training ranges widened by bands neither training nor "
                         "test uses)")
     p.add_argument("--n-test", type=int, default=600, help="held-out test slices (other parameter ranges)")
-    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--epochs", type=int, default=None,
+                   help="epochs to run (default 20; with --minutes, as many as the budget allows)")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=4e-3)
     p.add_argument("--crop", type=int, default=128, help="training crop side in px (0: whole slices)")
@@ -196,6 +197,14 @@ def _card_md(card: dict[str, object]) -> str:
     return "\n".join(lines)
 
 
+def epoch_count(args: argparse.Namespace) -> int:
+    """``--epochs`` if given; else 20, or with ``--minutes`` no epoch limit: the time budget alone governs the run
+    (the learning-rate schedule follows the budget, so a cap below it would stop before the rate has annealed)."""
+    if args.epochs is not None:
+        return int(args.epochs)
+    return 20 if args.minutes is None else 1_000_000
+
+
 def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     progress = not args.no_progress
@@ -205,7 +214,8 @@ def main(args: argparse.Namespace) -> int:
         out = Path(args.out) if args.out else REPO / "out" / "segmentation" / "smoke"
         cache = Path(args.cache_dir) / "smoke"
     else:
-        n_train, n_val, n_test, epochs = args.n_train, args.n_val, args.n_test, args.epochs
+        n_train, n_val, n_test = args.n_train, args.n_val, args.n_test
+        epochs = epoch_count(args)
         channels = tuple(int(c) for c in str(args.channels).split(","))
         out = Path(args.out) if args.out else REPO / "static" / "models"
         cache = Path(args.cache_dir)

@@ -107,3 +107,17 @@ def test_per_image_dice_weighs_a_missed_small_mask_like_a_large_one() -> None:
     fp = torch.full((1, 2, 16, 16), -8.0)
     fp[0, 0, 0:3, 0:3] = 8.0
     assert float(loss_fn(fp, empty, torch.tensor([0]), per_image=True)) > 0.8
+
+
+def test_a_time_budget_alone_sets_no_epoch_limit() -> None:
+    """With ``--minutes`` and no ``--epochs`` the budget governs (a 20-epoch cap would stop a 60-minute run after
+    20 minutes with the learning rate still high); ``--epochs`` still wins when given."""
+    import argparse
+
+    from console.commands.train_segmenter import add_arguments, epoch_count
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    assert epoch_count(p.parse_args([])) == 20
+    assert epoch_count(p.parse_args(["--minutes", "60"])) >= 10_000
+    assert epoch_count(p.parse_args(["--minutes", "60", "--epochs", "7"])) == 7
