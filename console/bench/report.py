@@ -20,10 +20,13 @@ def machine_info() -> dict[str, Any]:
     }
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    info["cpu_model"] = line.split(":", 1)[1].strip()
-                    break
+            fields = dict(line.split(":", 1) for line in f.read().split("\n\n")[0].splitlines() if ":" in line)
+        fields = {k.strip(): v.strip() for k, v in fields.items()}
+        if "model name" in fields:
+            info["cpu_model"] = fields["model name"]
+        if "cpu family" in fields and "model" in fields:
+            # two VMs that both say "AMD EPYC" can be different generations (family 25 model 1: Zen 3)
+            info["cpu_family_model"] = f"{fields['cpu family']}/{fields['model']}"
     except OSError:
         pass
     try:

@@ -296,7 +296,9 @@ def run(args: argparse.Namespace, browser: Any = None) -> dict[str, Any]:
             if r["emergency"] is not None:
                 emergencies.append(dict(r["emergency"], run=n))
             per_run.append({k: v for k, v in r.items() if k != "emergency"})
+        browser_version = str(getattr(chromium, "version", ""))
     summary: dict[str, Any] = {"clicks": len(trials), "runs": runs, "scene_stream_hz": scene_hz,
+                               "browser_version": browser_version,
                                "viewport_px": f"{vw}x{vh}",
                                "page_settle_ms_max": max((r["page_settle_ms"] or 0.0) for r in per_run)}
     for kind in ("pause", "resume"):

@@ -28,6 +28,7 @@ def test_ui_response_bench_quick_run(browser: Any) -> None:
     assert {"stale_badge_clicks", "webgl_context_losses", "page_errors", "frame_stalls", "main_thread_stalls",
             "frame_stalls_ms_max", "stale_warnings"} <= set(s)  # the page was watched (what it records: the test below)
     assert {"pause_ack_ms_median", "resume_state_ms_p95", "ack_under_200ms_fraction"} <= set(s)
+    assert s["browser_version"] == browser.version and s["browser_version"][0].isdigit(), s["browser_version"]
 
 
 def test_page_watch_records_lost_contexts_and_stalls(browser: Any) -> None:
