@@ -121,3 +121,24 @@ def test_a_time_budget_alone_sets_no_epoch_limit() -> None:
     assert epoch_count(p.parse_args([])) == 20
     assert epoch_count(p.parse_args(["--minutes", "60"])) >= 10_000
     assert epoch_count(p.parse_args(["--minutes", "60", "--epochs", "7"])) == 7
+
+
+def test_the_learning_rate_warms_up_and_anneals_over_a_time_budget_whatever_the_epoch_cap() -> None:
+    """With a budget and no epoch limit (``epoch_count``: a million epochs) the warm-up still ends at 5 % of the
+    budget and the rate reaches 2 % at its end; without a budget the schedule is the step-count one."""
+    import math
+
+    from tracker_core.segmentation.train import learning_rate
+
+    def cosine(frac: float) -> float:
+        return 0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * frac))
+
+    huge, budget = 1_000_000 * 450, 3600.0
+    assert learning_rate(1e-3, 0, huge, 0.0, budget) < 1e-6  # warming up
+    assert learning_rate(1e-3, 5000, huge, 0.05 * budget, budget) == pytest.approx(1e-3 * cosine(0.05))
+    assert learning_rate(1e-3, 20000, huge, 0.5 * budget, budget) == pytest.approx(1e-3 * 0.51)
+    assert learning_rate(1e-3, 40000, huge, budget, budget) == pytest.approx(1e-3 * 0.02)
+    assert learning_rate(1e-3, 0, huge, 0.0, budget, warm_up=False) == pytest.approx(1e-3)
+    # no budget: 1000 steps, warm-up over the first 50
+    assert learning_rate(1e-3, 9, 1000, 123.0, None) == pytest.approx(1e-3 * (10 / 50) * cosine(0.009))
+    assert learning_rate(1e-3, 500, 1000, 0.0, None) == pytest.approx(1e-3 * 0.51)

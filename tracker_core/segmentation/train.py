@@ -130,6 +130,17 @@ def loss_fn(logits: torch.Tensor, target: torch.Tensor, kinds: torch.Tensor, dic
     return bce + dice_weight * dice
 
 
+def learning_rate(lr: float, step: int, total_steps: int, elapsed_s: float, budget_s: float | None,
+                  warm_up: bool = True) -> float:
+    """Warm-up over the first 5 % of the run, then cosine decay to 2 % of ``lr``. With a time budget the run's
+    progress is the larger of the steps done and the budget spent, for the warm-up as for the decay: the rate has
+    annealed when the budget is spent however loaded the machine is, and warms up however large the epoch cap."""
+    progress = step / total_steps if budget_s is None else max(step / total_steps, elapsed_s / budget_s)
+    progress = min(1.0, progress)
+    warm = min(1.0, max((step + 1) / max(1, int(0.05 * total_steps)), progress / 0.05)) if warm_up else 1.0
+    return lr * warm * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * progress)))
+
+
 def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[NeedleUNet], float] | None = None,
           progress: bool = True) -> TrainResult:
     """Train a fresh :class:`NeedleUNet` on ``train_set``; ``val_fn(model) -> score`` picks the best epoch."""
@@ -150,12 +161,7 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
     budget_s = None if cfg.max_minutes is None else 60.0 * cfg.max_minutes
 
     def lr_at(step: int, elapsed_s: float) -> float:
-        # Warm-up then cosine decay over the run; with a time budget the "run" is the budget, so the
-        # learning rate has annealed by the time it is spent, however loaded the machine is.
-        frac = step / total_steps if budget_s is None else max(step / total_steps, elapsed_s / budget_s)
-        frac = min(1.0, frac)
-        warm = 1.0 if cfg.init_state is not None else min(1.0, (step + 1) / max(1, int(0.05 * total_steps)))
-        return cfg.lr * warm * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+        return learning_rate(cfg.lr, step, total_steps, elapsed_s, budget_s, warm_up=cfg.init_state is None)
 
     step = 0
     out_of_time = False
