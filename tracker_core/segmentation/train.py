@@ -172,7 +172,8 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
         model.train()
         order = rng.permutation(len(train_set))
         losses: list[float] = []
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress,
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}" if budget_s is None
+                   else f"epoch {epoch + 1} ({cfg.max_minutes:g} min budget)", disable=not progress,
                    unit="batch", leave=False)
         for b in bar:
             idx = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
