@@ -138,3 +138,29 @@ def test_the_classical_baseline_keeps_only_what_lies_in_the_window(fresh: list[S
     windowed = base.segment(s.image, s.kind, window=win)
     assert windowed and np.array_equal(windowed[0].mask, whole[0].mask)
     assert all(d.mask[v0:v1 + 1, u0:u1 + 1].sum() == d.area_px for d in windowed)
+
+
+def test_scores_are_expected_ious_and_rank_masks_by_quality(seg: NeedleSegmenter,
+                                                            fresh: list[SyntheticSlice]) -> None:
+    """The score is the mask's expected IoU under the network's own map (ring SCORE_RING_PX), and it orders the
+    detections of these slices by their true IoU with the label better than the mean probability does
+    (measured: Spearman 0.74 against 0.65 over their 35 detections)."""
+    from scipy import ndimage
+    from scipy.stats import spearmanr
+
+    from tracker_core.segmentation.segmenter import SCORE_RING_PX
+    assert seg.score_ring_px == SCORE_RING_PX > 0
+    scores, means, ious = [], [], []
+    for s in fresh:
+        dets, prob = seg.segment_with_probability(s.image, s.kind)
+        for d in dets:
+            grown = ndimage.binary_dilation(d.mask, structure=np.ones((3, 3), bool), iterations=SCORE_RING_PX)
+            inter = float(prob[d.mask].sum())
+            assert d.score == pytest.approx(inter / (d.area_px + float(prob[grown].sum()) - inter), rel=1e-6)
+            scores.append(d.score)
+            means.append(float(prob[d.mask].mean()))
+            ious.append(_iou(d.mask, s.mask))
+        assert [d.score for d in dets] == sorted((d.score for d in dets), reverse=True)
+    assert len(scores) >= 20
+    by_score, by_mean = spearmanr(scores, ious)[0], spearmanr(means, ious)[0]
+    assert by_score > by_mean, (by_score, by_mean)

@@ -17,6 +17,7 @@ from tracker_core.segmentation import (
     RoiError,
     SegmenterError,
     UNetConfig,
+    expected_iou,
     instances_from_probability,
     load_needle_segmenter,
     load_segmenter,
@@ -93,8 +94,61 @@ def test_nearby_lobes_are_one_instance_distant_ones_two() -> None:
     assert not big.mask[20:24, 14:16].any()
 
 
-def _whole_map_instances(prob: np.ndarray, threshold: float, min_area_px: int, group_px: int
-                         ) -> list[tuple[float, np.ndarray]]:
+def _expected_iou_reference(prob: np.ndarray, mask: np.ndarray, ring_px: int) -> float:
+    """Reference: the ratio of expectations on the whole map, the ring grown by 8-connected dilation steps."""
+    from scipy import ndimage
+    grown = ndimage.binary_dilation(mask, structure=np.ones((3, 3), bool), iterations=ring_px) if ring_px else mask
+    inter = float(prob[mask].sum())
+    return inter / (float(mask.sum()) + float(prob[grown].sum()) - inter)
+
+
+def test_expected_iou_rewards_a_crisp_mask_and_charges_the_uncertain_ring() -> None:
+    prob = np.zeros((32, 32), np.float32)
+    prob[10:14, 10:14] = 1.0
+    mask = prob > 0.5
+    assert expected_iou(prob, mask, 3) == pytest.approx(1.0)
+    # The same mask with needle probability 0.4 in a 1 px rim around it: the rim is expected missed needle.
+    rim = np.zeros_like(mask)
+    rim[9:15, 9:15] = True
+    rim &= ~mask
+    prob[rim] = 0.4
+    want = 16.0 / (16.0 + (16.0 + 0.4 * 20) - 16.0)   # |M| = 16, E|M∩G| = 16, E|G| = 16 + 0.4·20
+    assert expected_iou(prob, mask, 3) == pytest.approx(want)
+    assert expected_iou(prob, mask, 0) == pytest.approx(1.0)   # no ring: the rim is not looked at
+    # Uncertain inside: a mask of p = 0.6 pixels expects 0.6 of itself.
+    assert expected_iou(np.where(mask, 0.6, 0.0), mask, 2) == pytest.approx(0.6)
+    assert expected_iou(prob, np.zeros_like(mask), 3) == 0.0
+    with pytest.raises(ValueError, match="differ in shape"):
+        expected_iou(prob, mask[:, :-1], 3)
+
+
+@pytest.mark.parametrize("ring_px", [1, 2, 4, 7])
+def test_expected_iou_matches_the_dilation_reference_at_the_border(ring_px: int) -> None:
+    rng = np.random.default_rng(ring_px)
+    for _ in range(20):
+        prob = rng.random((24, 20)).astype(np.float32) ** 3
+        mask = np.zeros((24, 20), bool)
+        r, c = int(rng.choice([0, 23, int(rng.integers(24))])), int(rng.choice([0, 19, int(rng.integers(20))]))
+        mask[max(r - 2, 0):r + 2, max(c - 1, 0):c + 3] = True
+        assert expected_iou(prob, mask, ring_px) == pytest.approx(_expected_iou_reference(prob, mask, ring_px))
+
+
+def test_the_expected_iou_score_ranks_a_clean_mask_above_a_ragged_more_certain_one() -> None:
+    prob = np.zeros((64, 64), np.float32)
+    prob[10:16, 10:16] = 0.8            # a clean blob: nothing around it
+    prob[40:46, 40:46] = 0.95           # a surer blob whose map runs on at p = 0.45 below the threshold
+    prob[37:49, 37:49] = np.where(prob[37:49, 37:49] > 0, prob[37:49, 37:49], 0.45)
+    by_mean = instances_from_probability(prob, "axial", threshold=0.5, min_area_px=3)
+    by_iou = instances_from_probability(prob, "axial", threshold=0.5, min_area_px=3, score_ring_px=3)
+    assert [d.centroid_pixel for d in by_mean] == [(42.5, 42.5), (12.5, 12.5)]
+    assert [d.centroid_pixel for d in by_iou] == [(12.5, 12.5), (42.5, 42.5)]
+    assert by_iou[0].score == pytest.approx(0.8)
+    assert by_iou[1].score == pytest.approx(_expected_iou_reference(prob, by_iou[1].mask, 3))
+    assert [np.array_equal(a.mask, b.mask) for a, b in zip(by_iou[::-1], by_mean, strict=True)] == [True, True]
+
+
+def _whole_map_instances(prob: np.ndarray, threshold: float, min_area_px: int, group_px: int,
+                         ring_px: int = 0) -> list[tuple[float, np.ndarray]]:
     """Reference: the components computed on the whole map, without the bounding-box crop."""
     from scipy import ndimage
     eight = np.ones((3, 3), bool)
@@ -106,24 +160,26 @@ def _whole_map_instances(prob: np.ndarray, threshold: float, min_area_px: int, g
     for lab in range(1, n + 1):
         m = labels == lab
         if m.sum() >= min_area_px:
-            out.append((float(prob[m].mean()), m))
+            out.append((_expected_iou_reference(prob, m, ring_px) if ring_px else float(prob[m].mean()), m))
     out.sort(key=lambda t: (-t[0], -int(t[1].sum())))
     return out
 
 
-@pytest.mark.parametrize("group_px", [0, 1, 2, 3])
-def test_instances_equal_the_whole_map_computation(group_px: int) -> None:
+@pytest.mark.parametrize(("group_px", "ring_px"), [(0, 0), (1, 0), (2, 0), (3, 0), (0, 4), (2, 1), (2, 4), (3, 6)])
+def test_instances_equal_the_whole_map_computation(group_px: int, ring_px: int) -> None:
     # Blobs at the corners and edges (where the crop meets the image border), lobes just inside and just
-    # outside the grouping distance, and speckle: the cropped computation must give exactly the whole map's.
-    rng = np.random.default_rng(group_px)
+    # outside the grouping distance, and speckle: the cropped computation must give exactly the whole map's,
+    # scores included (with a ring, the expected IoU, whose ring reaches past the crop and into neighbours).
+    rng = np.random.default_rng(group_px + 10 * ring_px)
     for trial in range(30):
         prob = (rng.random((48, 40)) ** 30).astype(np.float32)
         for _ in range(int(rng.integers(1, 5))):
             r = int(rng.choice([0, 1, 46, 47, int(rng.integers(48))]))
             c = int(rng.choice([0, 39, int(rng.integers(40))]))
             prob[max(r - 2, 0):r + 2, max(c - 3, 0):c + 3] = rng.uniform(0.55, 1.0)
-        got = instances_from_probability(prob, "axial", threshold=0.5, min_area_px=2, group_px=group_px)
-        ref = _whole_map_instances(prob, 0.5, 2, group_px)[:20]  # at most 20 instances are returned
+        got = instances_from_probability(prob, "axial", threshold=0.5, min_area_px=2, group_px=group_px,
+                                         score_ring_px=ring_px)
+        ref = _whole_map_instances(prob, 0.5, 2, group_px, ring_px)[:20]  # at most 20 instances are returned
         assert len(got) == len(ref), trial
         for d, (score, mask) in zip(got, ref, strict=True):
             assert d.mask.shape == prob.shape

@@ -12,7 +12,7 @@ imported on demand, not here.
 
 from .centre_refiner import DEFAULT_CENTRE_REFINER, CentreRefiner, load_centre_refiner, save_centre_refiner
 from .classical import ClassicalParams, ClassicalSegmenter
-from .detections import Detection, instances_from_probability
+from .detections import Detection, expected_iou, instances_from_probability
 from .errors import SegmenterError, check_kind
 from .evaluate import (
     CATEGORY_ID,
@@ -66,6 +66,7 @@ __all__ = [
     "coco_map",
     "count_parameters",
     "evaluate_segmenter",
+    "expected_iou",
     "instances_from_probability",
     "load_centre_refiner",
     "load_needle_segmenter",

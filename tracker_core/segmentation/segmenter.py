@@ -2,7 +2,8 @@
 
 ``seg.segment(image, kind)`` takes a 2D image of any numeric dtype and intensity scale and ``kind`` in
 ``"axial"`` / ``"refined"``, and returns :class:`~tracker_core.segmentation.detections.Detection` objects
-(``.mask`` bool with the image's shape, ``.score`` in 0..1), best first. An optional
+(``.mask`` bool with the image's shape, ``.score`` in 0..1: the mask's expected IoU under the network's own map),
+best first. An optional
 :class:`~tracker_core.segmentation.roi.RegionOfInterest` drops detections the robot cannot have made.
 
 Weight files are ``torch.save`` dictionaries loaded with ``torch.load(weights_only=True)`` (never unpickled):
@@ -46,6 +47,11 @@ Window = tuple[int, int, int, int]
 #: changed the mask at up to 53 pixels of 68 slices, 24 px at 8, 32 px at none (|Δp| ≤ 0.025), 48 px nothing).
 WINDOW_CONTEXT_PX = 32
 
+#: Ring (px) of :func:`~tracker_core.segmentation.detections.expected_iou`, the learned segmenter's detection score.
+#: Chosen on the ``calib`` split with the shipped weights (twenty-sixth session): rings of 2–8 px scored within
+#: 0.003 of each other in each mAP figure, all above the mean probability (axial mAP50-95 0.254 → 0.284).
+SCORE_RING_PX = 4
+
 
 @runtime_checkable
 class Segmenter(Protocol):
@@ -88,7 +94,7 @@ class NeedleSegmenter:
     def __init__(self, model: NeedleUNet, threshold: float = 0.5, min_area_px: int = 3, group_px: int = 2,
                  name: str = "needle-unet", meta: dict[str, object] | None = None,
                  kind_thresholds: dict[str, float] | None = None,
-                 kind_min_area_px: dict[str, int] | None = None) -> None:
+                 kind_min_area_px: dict[str, int] | None = None, score_ring_px: int = SCORE_RING_PX) -> None:
         self.name = name
         self.config = model.config
         self.threshold = float(threshold)
@@ -98,6 +104,8 @@ class NeedleSegmenter:
         self.kind_min_area_px = {check_kind(k): int(v) for k, v in (kind_min_area_px or {}).items()}
         self.min_area_px = int(min_area_px)
         self.group_px = int(group_px)
+        #: Detections are scored by their expected IoU with this ring (px); 0: the mean probability instead.
+        self.score_ring_px = int(score_ring_px)
         self.meta = dict(meta or {})
         #: SHA-256 of the weight file it was loaded from (None if built in memory): the learned refiners are
         #: trained for one segmenter and used only with it.
@@ -161,7 +169,7 @@ class NeedleSegmenter:
         prob = self.probability(image, kind, window)
         thr = self.kind_thresholds.get(kind, self.threshold) if threshold is None else threshold
         dets = instances_from_probability(prob, kind, thr, self.kind_min_area_px.get(kind, self.min_area_px),
-                                          self.group_px)
+                                          self.group_px, score_ring_px=self.score_ring_px)
         return (roi.filter(dets) if roi is not None else dets), prob
 
 
