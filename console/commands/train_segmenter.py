@@ -63,6 +63,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pos-weight", type=float, default=1.0, help="BCE weight of needle pixels")
     p.add_argument("--dice", choices=("pooled", "per-image"), default="pooled",
                    help="soft Dice pooled per kind over the batch, or per slice and averaged")
+    p.add_argument("--region-loss", choices=("dice", "lovasz"), default="dice",
+                   help="the term beside the BCE: soft Dice (see --dice) or the Lovász hinge per slice (an IoU "
+                        "surrogate)")
+    p.add_argument("--ema", type=float, default=None, metavar="DECAY",
+                   help="also validate an exponential moving average of the weights (decay per step, e.g. 0.999) "
+                        "each epoch and keep it when it scores best")
     p.add_argument("--init", default=None, help="continue training from this weight file (same architecture)")
     p.add_argument("--recalibrate", default=None, metavar="WEIGHTS",
                    help="no training: re-calibrate this weight file's per-kind thresholds / minimum areas on the "
@@ -106,7 +112,8 @@ def calibrate_thresholds(seg: NeedleSegmenter, ds: SyntheticSet
             for area in MIN_AREA_GRID:
                 samples = []
                 for i in idx:
-                    dets = instances_from_probability(probs[i], kind, thr, area, seg.group_px)
+                    dets = instances_from_probability(probs[i], kind, thr, area, seg.group_px,
+                                                      score_ring_px=seg.score_ring_px)
                     gt = ds.masks[i]
                     samples.append(EvalSample(kind, tuple(gt.shape), [gt] if gt.any() else [],  # type: ignore
                                               [d.mask for d in dets], [d.score for d in dets]))
@@ -121,6 +128,20 @@ def calibrate_thresholds(seg: NeedleSegmenter, ds: SyntheticSet
     return best, best_area, table
 
 
+def _loss_name(cfg: TrainConfig) -> str:
+    if cfg.region_loss == "lovasz":
+        return "BCE + Lovász hinge (per slice, averaged)"
+    return ("BCE + soft Dice (per slice, averaged)" if cfg.dice_per_image
+            else "BCE + soft Dice (per kind, pooled over the batch)")
+
+
+def _score_rule(card: dict[str, object]) -> str:
+    """How the card's detections were scored (cards from before the expected-IoU score say nothing: mean)."""
+    ring = int(card.get("score_ring_px", 0))  # type: ignore[call-overload]
+    return (f"score = the mask's expected IoU under the map (ring {ring} px)" if ring > 0
+            else "score = mean probability")
+
+
 def _training_line(tr: object) -> str:
     """One line per training stage, oldest first (``previous_training`` chains earlier stages)."""
     stages = []
@@ -130,7 +151,9 @@ def _training_line(tr: object) -> str:
         stages.append(f"{tr.get('epochs_run')} epochs in {tr.get('seconds')} s (best epoch {tr.get('best_epoch')}; "
                       f"lr {cfg.get('lr')}, crop {cfg.get('crop')}, batch {cfg.get('batch_size')}, "
                       f"BCE pos_weight {cfg.get('pos_weight', 1.0)}"
-                      f"{', Dice per slice' if cfg.get('dice_per_image') else ''})")
+                      f"{', Dice per slice' if cfg.get('dice_per_image') else ''}"
+                      f"{', Lovász hinge' if cfg.get('region_loss') == 'lovasz' else ''}"
+                      f"{', the weights moving average' if tr.get('best_is_ema') else ''})")
         tr = tr.get("previous_training")
     if not stages:
         return "not recorded"
@@ -159,7 +182,7 @@ def _card_md(card: dict[str, object]) -> str:
         "## Model", "",
         f"- Architecture: full-resolution U-Net, channels per level {card['channels']}, two 1×1 heads "
         "(axial, refined), BatchNorm folded into the convs at load time; instances = connected components of "
-        f"p > {card['threshold']} (lobes within {card['group_px']} px grouped), score = mean probability.",
+        f"p > {card['threshold']} (lobes within {card['group_px']} px grouped), {_score_rule(card)}.",
         f"- Parameters: {card['n_parameters']:,}; file size {card['file_bytes']:,} bytes.",
         f"- Training: {_training_line(card.get('training'))}", "",
         "## Data (all synthetic, from tracker_core.mrsim; no real scans)", "",
@@ -237,7 +260,8 @@ def main(args: argparse.Namespace) -> int:
     cfg = TrainConfig(epochs=epochs, batch_size=args.batch_size, lr=args.lr, crop=args.crop or None,
                       seed=args.seed, threads=args.threads, channels=channels, max_minutes=args.minutes,
                       init_state=init_state, pos_weight=args.pos_weight,
-                      dice_per_image=args.dice == "per-image")
+                      dice_per_image=args.dice == "per-image", region_loss=args.region_loss,
+                      ema_decay=args.ema)
     previous = None
     if args.init and (Path(args.init).parent / "model_card.json").is_file():
         previous = json.loads((Path(args.init).parent / "model_card.json").read_text()).get("training")
@@ -247,8 +271,7 @@ def main(args: argparse.Namespace) -> int:
                 "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()
                            if k != "init_state"},
                 "initialised_from": args.init, "previous_training": previous, "validation_split": args.val_split,
-                "history": result.history, "loss": ("BCE + soft Dice (per slice, averaged)" if cfg.dice_per_image
-                         else "BCE + soft Dice (per kind, pooled over the batch)"),
+                "history": result.history, "loss": _loss_name(cfg), "best_is_ema": result.best_is_ema,
                 "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
                 "augmentation": "flips, transposes, crops, gamma"}
     return _finish(args, result.model, training, channels, out, cache, train_ds, val_ds, test_ds, t_data,
@@ -282,6 +305,7 @@ def _finish(args: argparse.Namespace, model: NeedleUNet, training: dict[str, obj
         "n_parameters": count_parameters(model), "threshold": seg.kind_thresholds or seg.threshold,
         "min_area_px": seg.kind_min_area_px or seg.min_area_px,
         "threshold_calibration_val": calibration, "validation_split": args.val_split, "group_px": seg.group_px,
+        "score_ring_px": seg.score_ring_px,
         "data": {"train": n_train, "val": n_val, "test": n_test, "generation_s": round(t_data, 1),
                  "kinds_train": {k: train_ds.kinds.count(k) for k in ("axial", "refined")},
                  "needle_free_train": int(sum(1 for m in train_ds.masks if not m.any()))},

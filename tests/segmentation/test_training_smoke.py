@@ -11,6 +11,7 @@ import pytest
 from console.cli import main as cli_main
 from tracker_core.segmentation import load_needle_segmenter, normalize_image
 from tracker_core.segmentation.dataset import generate_set
+from tracker_core.segmentation.segmenter import SCORE_RING_PX
 from tracker_core.segmentation.train import SegmentationArrays, TrainConfig, loss_fn, train
 
 
@@ -50,6 +51,9 @@ def test_train_segmenter_smoke_writes_loadable_weights_and_a_model_card(tmp_path
     assert set(card["scores"]["test"]) == {"unet", "classical"}
     assert "axial_map50" in card["scores"]["test"]["unet"] or "refined_map50" in card["scores"]["test"]["unet"]
     assert "Model card" in (out / "MODEL_CARD.md").read_text()
+    # The card says how its detections were scored: by their expected IoU, the segmenter's rule.
+    assert card["score_ring_px"] == SCORE_RING_PX > 0
+    assert f"expected IoU under the map (ring {SCORE_RING_PX} px)" in (out / "MODEL_CARD.md").read_text()
     coco = json.loads((tmp_path / "cache" / "smoke" / "test_8_coco.json").read_text())
     assert len(coco["images"]) == 8 and {c["name"] for c in coco["categories"]} == {"axial", "refined"}
 
@@ -142,3 +146,59 @@ def test_the_learning_rate_warms_up_and_anneals_over_a_time_budget_whatever_the_
     # no budget: 1000 steps, warm-up over the first 50
     assert learning_rate(1e-3, 9, 1000, 123.0, None) == pytest.approx(1e-3 * (10 / 50) * cosine(0.009))
     assert learning_rate(1e-3, 500, 1000, 0.0, None) == pytest.approx(1e-3 * 0.51)
+
+
+def test_the_lovasz_hinge_at_a_set_of_unit_errors_is_that_sets_jaccard_loss() -> None:
+    """At hinge errors that are 1 on a set M of pixels and 0 elsewhere (logit 0 there, ±1 with the right sign
+    elsewhere) the Lovász extension equals the Jaccard loss of M itself, |M| / |G ∪ M| (Berman et al., eq. 8),
+    whatever M and G; with every pixel right by a margin it is 0, and it grows with the errors."""
+    import torch
+
+    from tracker_core.segmentation.train import lovasz_hinge
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        gt = rng.random((2, 6, 7)) < rng.uniform(0.0, 0.5)
+        wrong = rng.random((2, 6, 7)) < rng.uniform(0.05, 0.5)
+        logits = np.where(gt, 1.0, -1.0)
+        logits[wrong] = 0.0
+        got = float(lovasz_hinge(torch.tensor(logits), torch.tensor(gt, dtype=torch.float64)))
+        want = np.mean([wrong[i].sum() / (gt[i] | wrong[i]).sum() for i in range(2)])
+        assert got == pytest.approx(want, abs=1e-9)
+    gt_t = torch.tensor(gt, dtype=torch.float64)
+    right = torch.tensor(np.where(gt, 3.0, -3.0))
+    assert float(lovasz_hinge(right, gt_t)) == 0.0
+    assert float(lovasz_hinge(0.1 * right, gt_t)) > float(lovasz_hinge(0.3 * right, gt_t)) > 0.0  # margins < 1
+    with pytest.raises(ValueError, match="must both be"):
+        lovasz_hinge(right[0], gt_t[0])
+    # In the training loss it replaces the Dice; an unknown name is refused.
+    kinds = torch.tensor([0, 1])
+    both = torch.stack([right, right], 1)
+    assert float(loss_fn(both, gt_t, kinds, region="lovasz")) < 0.1
+    with pytest.raises(ValueError, match="region loss"):
+        loss_fn(both, gt_t, kinds, region="iou")
+
+
+def test_a_moving_average_of_the_weights_is_validated_and_kept_when_it_scores_best() -> None:
+    """With ``ema_decay`` each epoch validates the trained and then the averaged model; here the validator prefers
+    every second model it sees (the averaged one), so that one is kept: different weights from the trained ones."""
+    import torch
+
+    ds = generate_set("train", 8, progress=False)
+    arrays = SegmentationArrays(images=np.stack([normalize_image(i) for i in ds.images]), masks=ds.masks,
+                                kinds=ds.kind_index)
+    seen: list[dict[str, torch.Tensor]] = []
+
+    def val_fn(model: torch.nn.Module) -> float:
+        seen.append({k: v.clone() for k, v in model.state_dict().items()})
+        return float(len(seen) % 2 == 0) + 0.01 * len(seen)
+
+    cfg = TrainConfig(epochs=2, batch_size=4, crop=32, channels=(4, 8), ema_decay=0.5, lr=1e-2)
+    result = train(arrays, cfg, val_fn=val_fn, progress=False)
+    assert len(seen) == 4 and [set(r) >= {"val_score", "val_score_ema"} for r in result.history] == [True, True]
+    assert result.best_is_ema and result.best_epoch == 2
+    kept = result.model.state_dict()
+    assert all(torch.equal(kept[k], seen[3][k]) for k in kept)
+    assert not all(torch.equal(seen[2][k], seen[3][k]) for k in kept if kept[k].is_floating_point())
+    with pytest.raises(ValueError, match="ema_decay"):
+        train(arrays, TrainConfig(epochs=1, crop=32, channels=(4, 8), ema_decay=1.0), progress=False)

@@ -1,4 +1,5 @@
-"""Training loop for :class:`~tracker_core.segmentation.model.NeedleUNet`: BCE + Dice, AdamW, warm-up + cosine LR.
+"""Training loop for :class:`~tracker_core.segmentation.model.NeedleUNet`: BCE + Dice (or the Lovász hinge), AdamW,
+warm-up + cosine LR, optionally an exponential moving average of the weights.
 
 Each sample trains only the head of its own kind (``"axial"`` → channel 0, ``"refined"`` → channel 1); a
 needle-free slice teaches its head to say "nothing here". Augmentation: random flips and transposes (the
@@ -15,6 +16,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
@@ -65,6 +67,12 @@ class TrainConfig:
     predicted in a needle-free slice costs), instead of pooled per kind over the batch."""
     pos_weight: float = 1.0
     """BCE weight of needle pixels (> 1 against the under-confidence tiny cross-sections cause)."""
+    region_loss: str = "dice"
+    """The term beside the BCE: ``"dice"`` (soft Dice, see ``dice_per_image``) or ``"lovasz"`` (the Lovász hinge
+    per slice: a convex surrogate of 1 − IoU, the quantity mask mAP50-95 grades)."""
+    ema_decay: float | None = None
+    """Also keep an exponential moving average of the weights (and BatchNorm statistics) with this decay per step;
+    each epoch both the trained and the averaged model are validated, and the best of either is kept."""
     seed: int = 0
     threads: int = 2
     channels: tuple[int, ...] = (8, 16, 32, 48)
@@ -80,6 +88,8 @@ class TrainResult:
     history: list[dict[str, float]] = field(default_factory=list)
     best_epoch: int = -1
     seconds: float = 0.0
+    best_is_ema: bool = False
+    """Whether the kept weights are the moving average's (``TrainConfig.ema_decay``) rather than the trained ones."""
 
 
 def _augment(x: NDArray[np.float32], y: NDArray[np.bool_], rng: np.random.Generator, crop: int | None
@@ -108,12 +118,39 @@ def _augment(x: NDArray[np.float32], y: NDArray[np.bool_], rng: np.random.Genera
     return np.ascontiguousarray(x, dtype=np.float32), np.ascontiguousarray(y)
 
 
+def lovasz_hinge(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The Lovász hinge per image, averaged (Berman, Triki & Blaschko, CVPR 2018): the Lovász extension of the
+    Jaccard loss 1 − IoU(target, prediction) evaluated on the hinge errors ``max(0, 1 − s·logit)`` (s = ±1 for
+    needle / background). ``logits`` and ``target`` are ``(N, H, W)``; a needle-free image costs its largest error.
+    """
+    if logits.shape != target.shape or logits.dim() != 3:
+        raise ValueError(f"lovasz_hinge: logits {tuple(logits.shape)} and target {tuple(target.shape)} must both be "
+                         "(N, H, W)")
+    losses = []
+    for lg, gt in zip(logits.flatten(1), target.flatten(1), strict=True):
+        errors = 1.0 - lg * (2.0 * gt - 1.0)
+        errors_sorted, perm = torch.sort(errors, descending=True)
+        gt_sorted = gt[perm]
+        total = gt_sorted.sum()
+        intersection = total - gt_sorted.cumsum(0)
+        union = total + (1.0 - gt_sorted).cumsum(0)
+        jaccard = 1.0 - intersection / union
+        grad = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+        losses.append(torch.dot(functional.relu(errors_sorted), grad))
+    return torch.stack(losses).mean()
+
+
 def loss_fn(logits: torch.Tensor, target: torch.Tensor, kinds: torch.Tensor, dice_weight: float = 1.0,
-            pos_weight: float = 1.0, per_image: bool = False) -> torch.Tensor:
+            pos_weight: float = 1.0, per_image: bool = False, region: str = "dice") -> torch.Tensor:
     """BCE over the sample's own head plus a soft Dice per kind over the batch (pooled, so empty slices count),
-    or with ``per_image`` a soft Dice per slice, averaged over the batch (small masks weigh as much as large)."""
+    or with ``per_image`` a soft Dice per slice, averaged over the batch (small masks weigh as much as large);
+    with ``region="lovasz"`` the Lovász hinge per slice instead of the Dice (weighted by ``dice_weight``)."""
+    if region not in ("dice", "lovasz"):
+        raise ValueError(f"region loss must be 'dice' or 'lovasz', got {region!r}")
     sel = logits.gather(1, kinds.view(-1, 1, 1, 1).expand(-1, 1, *logits.shape[2:]))[:, 0]
     bce = functional.binary_cross_entropy_with_logits(sel, target, pos_weight=torch.tensor(float(pos_weight)))
+    if region == "lovasz":
+        return bce + dice_weight * lovasz_hinge(sel, target)
     p = torch.sigmoid(sel)
     if per_image:
         inter = (p * target).sum(dim=(1, 2))
@@ -156,6 +193,12 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
         raise ValueError(f"crop {cfg.crop} must be a multiple of {model.config.multiple}")
     model = model.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    ema = None
+    if cfg.ema_decay is not None:
+        if not 0.0 < cfg.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in (0, 1), got {cfg.ema_decay}")
+        ema = torch.optim.swa_utils.AveragedModel(
+            model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True)
     steps_per_epoch = max(1, math.ceil(len(train_set) / cfg.batch_size))
     total_steps = cfg.epochs * steps_per_epoch
     budget_s = None if cfg.max_minutes is None else 60.0 * cfg.max_minutes
@@ -185,9 +228,11 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, time.perf_counter() - t0)
             opt.zero_grad(set_to_none=True)
-            loss = loss_fn(model(x), y, k, cfg.dice_weight, cfg.pos_weight, cfg.dice_per_image)
+            loss = loss_fn(model(x), y, k, cfg.dice_weight, cfg.pos_weight, cfg.dice_per_image, cfg.region_loss)
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update_parameters(model)
             step += 1
             losses.append(float(loss.detach()))
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{opt.param_groups[0]['lr']:.1e}")
@@ -203,6 +248,18 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
             rec["val_score"] = score
             if score > best_score:
                 best_score, best_state, result.best_epoch = score, copy.deepcopy(model.state_dict()), epoch + 1
+                result.best_is_ema = False
+            if ema is not None:
+                averaged = cast(NeedleUNet, copy.deepcopy(ema.module)).eval()
+                ema_score = float(val_fn(copy.deepcopy(averaged)))
+                rec["val_score_ema"] = ema_score
+                if ema_score > best_score:
+                    best_score, best_state, result.best_epoch = ema_score, copy.deepcopy(averaged.state_dict()), \
+                        epoch + 1
+                    result.best_is_ema = True
+        elif ema is not None:
+            best_state, result.best_epoch = copy.deepcopy(ema.module.state_dict()), epoch + 1
+            result.best_is_ema = True
         else:
             best_state, result.best_epoch = copy.deepcopy(model.state_dict()), epoch + 1
         result.history.append(rec)
