@@ -21,13 +21,13 @@ class RobotPanel:
         self._seq = j.seq
         rows = [(f"joint {n + 1}", f"{q} steps") for n, q in enumerate(j.q_steps)]
         rows.append(("moving", "<b style='color:#d29922'>yes</b>" if j.moving else "no"))
-        low = getattr(j, "supply_min_kPa", None)
+        low = j.supply_min_kPa
         if low is not None and j.supply_kPa < low:
             rows.append(("supply", f"<b style='color:#f85149'>{j.supply_kPa:.0f} kPa: LOW</b> (no motion below "
                                    f"{low:.0f} kPa)"))
         else:
             rows.append(("supply", f"{j.supply_kPa:.0f} kPa"))
-        depth = getattr(j, "insertion_mm", None)
+        depth = j.insertion_mm
         if depth is not None:
             rows.append(("insertion", f"{float(depth):.1f} mm"))
         self.info.content = card("Joint state", rows, accent="#d29922" if j.moving else "#3fb950") + (
