@@ -48,8 +48,9 @@ Window = tuple[int, int, int, int]
 WINDOW_CONTEXT_PX = 32
 
 #: Ring (px) of :func:`~tracker_core.segmentation.detections.expected_iou`, the learned segmenter's detection score.
-#: Chosen on the ``calib`` split with the shipped weights (twenty-sixth session): rings of 2–8 px scored within
-#: 0.003 of each other in each mAP figure, all above the mean probability (axial mAP50-95 0.254 → 0.284).
+#: Chosen on the ``calib`` split with the shipped weights (twenty-sixth session): every ring of 1–8 px beat the mean
+#: probability (axial mAP50-95 0.254 → 0.284); from 2 px on the axial figures are flat and the refined ones rise
+#: slowly (+0.004 at 8 px); 4 px is about the reach of the artefact's uncertain edge (docs/benchmarks.md).
 SCORE_RING_PX = 4
 
 
