@@ -153,7 +153,7 @@ def _training_line(tr: object) -> str:
                       f"BCE pos_weight {cfg.get('pos_weight', 1.0)}"
                       f"{', Dice per slice' if cfg.get('dice_per_image') else ''}"
                       f"{', Lovász hinge' if cfg.get('region_loss') == 'lovasz' else ''}"
-                      f"{', the weights moving average' if tr.get('best_is_ema') else ''})")
+                      f"{', the moving average of the weights kept' if tr.get('best_is_ema') else ''})")
         tr = tr.get("previous_training")
     if not stages:
         return "not recorded"

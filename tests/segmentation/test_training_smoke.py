@@ -202,3 +202,15 @@ def test_a_moving_average_of_the_weights_is_validated_and_kept_when_it_scores_be
     assert not all(torch.equal(seen[2][k], seen[3][k]) for k in kept if kept[k].is_floating_point())
     with pytest.raises(ValueError, match="ema_decay"):
         train(arrays, TrainConfig(epochs=1, crop=32, channels=(4, 8), ema_decay=1.0), progress=False)
+
+
+def test_the_model_cards_training_line_names_the_lovasz_loss_and_a_kept_average() -> None:
+    from console.commands.train_segmenter import _training_line
+
+    first = {"epochs_run": 5, "seconds": 10.0, "best_epoch": 4, "config": {"lr": 0.004, "crop": 128, "batch_size": 16}}
+    second = {"epochs_run": 36, "seconds": 3600.0, "best_epoch": 32, "best_is_ema": True, "previous_training": first,
+              "config": {"lr": 0.001, "crop": 96, "batch_size": 16, "pos_weight": 3.0, "region_loss": "lovasz"}}
+    line = _training_line(second)
+    older, newer = line.split("; then ")
+    assert "Lovász" not in older and "moving average" not in older
+    assert "36 epochs" in newer and "Lovász hinge" in newer and "the moving average of the weights kept" in newer
