@@ -193,13 +193,24 @@ def test_a_moving_average_of_the_weights_is_validated_and_kept_when_it_scores_be
         seen.append({k: v.clone() for k, v in model.state_dict().items()})
         return float(len(seen) % 2 == 0) + 0.01 * len(seen)
 
-    cfg = TrainConfig(epochs=2, batch_size=4, crop=32, channels=(4, 8), ema_decay=0.5, lr=1e-2)
+    from tracker_core.segmentation.model import NeedleUNet, UNetConfig
+
+    start = {k: v.clone() for k, v in NeedleUNet(UNetConfig(channels=(4, 8))).state_dict().items()}
+    cfg = TrainConfig(epochs=2, batch_size=4, crop=32, channels=(4, 8), ema_decay=0.5, lr=1e-2, init_state=start)
     result = train(arrays, cfg, val_fn=val_fn, progress=False)
     assert len(seen) == 4 and [set(r) >= {"val_score", "val_score_ema"} for r in result.history] == [True, True]
     assert result.best_is_ema and result.best_epoch == 2
     kept = result.model.state_dict()
     assert all(torch.equal(kept[k], seen[3][k]) for k in kept)
-    assert not all(torch.equal(seen[2][k], seen[3][k]) for k in kept if kept[k].is_floating_point())
+    weights = [k for k in kept if kept[k].is_floating_point()]
+    assert not all(torch.equal(seen[2][k], seen[3][k]) for k in weights)
+    # An average of the recent weights (decay 0.5 per step): it has left the start and lies nearer the trained
+    # weights than the start does.
+    def dist(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+        return float(sum(((a[k].float() - b[k].float()) ** 2).sum() for k in weights)) ** 0.5
+
+    assert dist(seen[3], start) > 0.1 * dist(seen[2], start)
+    assert dist(seen[3], seen[2]) < dist(start, seen[2])
     with pytest.raises(ValueError, match="ema_decay"):
         train(arrays, TrainConfig(epochs=1, crop=32, channels=(4, 8), ema_decay=1.0), progress=False)
 

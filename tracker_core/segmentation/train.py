@@ -250,11 +250,11 @@ def train(train_set: SegmentationArrays, cfg: TrainConfig, val_fn: Callable[[Nee
                 best_score, best_state, result.best_epoch = score, copy.deepcopy(model.state_dict()), epoch + 1
                 result.best_is_ema = False
             if ema is not None:
-                averaged = cast(NeedleUNet, copy.deepcopy(ema.module)).eval()
-                ema_score = float(val_fn(copy.deepcopy(averaged)))
+                # The validator gets its own copy (as the trained model's); the state kept is the average's.
+                ema_score = float(val_fn(cast(NeedleUNet, copy.deepcopy(ema.module)).eval()))
                 rec["val_score_ema"] = ema_score
                 if ema_score > best_score:
-                    best_score, best_state, result.best_epoch = ema_score, copy.deepcopy(averaged.state_dict()), \
+                    best_score, best_state, result.best_epoch = ema_score, copy.deepcopy(ema.module.state_dict()), \
                         epoch + 1
                     result.best_is_ema = True
         elif ema is not None:
