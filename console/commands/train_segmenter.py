@@ -34,6 +34,7 @@ from tracker_core.segmentation import (
     save_weights,
 )
 from tracker_core.segmentation.dataset import SPLITS, SyntheticSet, cached_set, split_ranges_dict
+from tracker_core.segmentation.grow import add_level
 from tracker_core.segmentation.train import SegmentationArrays, TrainConfig, train
 
 log = logging.getLogger(__name__)
@@ -70,6 +71,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also validate an exponential moving average of the weights (decay per step, e.g. 0.999) "
                         "each epoch and keep it when it scores best")
     p.add_argument("--init", default=None, help="continue training from this weight file (same architecture)")
+    p.add_argument("--add-level", type=int, default=None, metavar="CHANNELS",
+                   help="with --init: grow the network by one level of CHANNELS at the bottom before training, "
+                        "initialised to compute what the --init network computes (tracker_core.segmentation.grow)")
     p.add_argument("--recalibrate", default=None, metavar="WEIGHTS",
                    help="no training: re-calibrate this weight file's per-kind thresholds / minimum areas on the "
                         "validation split, re-evaluate, and rewrite weights + model card (training record kept)")
@@ -90,6 +94,9 @@ def _val_score(ds: SyntheticSet):  # type: ignore[no-untyped-def]
         return float(np.mean(vals)) if vals else 0.0
     return score
 
+
+#: Training slices whose bottom-level statistics initialise a level added with ``--add-level``.
+GROW_SAMPLE = 64
 
 THRESHOLD_GRID = (0.2, 0.3, 0.4, 0.5, 0.6, 0.7)
 MIN_AREA_GRID = (3, 6, 10, 15, 20, 30)
@@ -148,7 +155,10 @@ def _training_line(tr: object) -> str:
     while isinstance(tr, dict):
         cfg = tr.get("config") or {}
         assert isinstance(cfg, dict)
-        stages.append(f"{tr.get('epochs_run')} epochs in {tr.get('seconds')} s (best epoch {tr.get('best_epoch')}; "
+        grown = tr.get("added_level")
+        stages.append(f"{f'grown by a level of {grown} channels, ' if grown else ''}"
+                      f"{tr.get('epochs_run')} epochs in {tr.get('seconds')} s "
+                      f"(best epoch {tr.get('best_epoch')}; "
                       f"lr {cfg.get('lr')}, crop {cfg.get('crop')}, batch {cfg.get('batch_size')}, "
                       f"BCE pos_weight {cfg.get('pos_weight', 1.0)}"
                       f"{', Dice per slice' if cfg.get('dice_per_image') else ''}"
@@ -254,8 +264,13 @@ def main(args: argparse.Namespace) -> int:
         return _finish(args, net, training, net.config.channels, out, cache, train_ds, val_ds, test_ds, t_data,
                        best_epoch=(training or {}).get("best_epoch", -1))
     init_state = None
+    if args.add_level is not None and not args.init:
+        raise SystemExit("train-segmenter: --add-level grows a trained network: give it one with --init")
     if args.init:
         init_net, _ = load_weights(args.init)
+        if args.add_level is not None:
+            sample = torch.from_numpy(_arrays(train_ds).images[:GROW_SAMPLE])[:, None]
+            init_net = add_level(init_net, args.add_level, sample)
         init_state, channels = init_net.state_dict(), init_net.config.channels
     cfg = TrainConfig(epochs=epochs, batch_size=args.batch_size, lr=args.lr, crop=args.crop or None,
                       seed=args.seed, threads=args.threads, channels=channels, max_minutes=args.minutes,
@@ -270,7 +285,8 @@ def main(args: argparse.Namespace) -> int:
                 "seconds": round(result.seconds, 1),
                 "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg).items()
                            if k != "init_state"},
-                "initialised_from": args.init, "previous_training": previous, "validation_split": args.val_split,
+                "initialised_from": args.init, "added_level": args.add_level, "previous_training": previous,
+                "validation_split": args.val_split,
                 "history": result.history, "loss": _loss_name(cfg), "best_is_ema": result.best_is_ema,
                 "optimizer": "AdamW, warm-up + cosine LR (over the time budget if one is set)",
                 "augmentation": "flips, transposes, crops, gamma"}
