@@ -12,6 +12,7 @@ from tracker_core.geometry import SlicePose
 from tracker_core.segmentation import (
     Detection,
     ImageError,
+    NeedleSegmenter,
     NeedleUNet,
     RegionOfInterest,
     RoiError,
@@ -24,7 +25,7 @@ from tracker_core.segmentation import (
     normalize_image,
     save_weights,
 )
-from tracker_core.segmentation.segmenter import WEIGHTS_FORMAT
+from tracker_core.segmentation.segmenter import WEIGHTS_FORMAT, window_context_px
 
 
 def texture(seed: int = 0, shape: tuple[int, int] = (64, 64)) -> np.ndarray:
@@ -312,3 +313,13 @@ def test_weights_that_do_not_fit_the_declared_architecture_are_refused(tmp_path:
     torch.save(blob, tmp_path / "nan.pt")
     with pytest.raises(SegmenterError, match="NaN"):
         load_segmenter(tmp_path / "nan.pt", num_threads=None)
+
+
+def test_a_windows_context_grows_with_the_networks_depth() -> None:
+    """Each level doubles how far a pixel's output reaches into the input, so the window's context does too: 32 px
+    for the four-level network it was measured on, 64 px for five (measured too, docs/segmentation.md)."""
+    assert [window_context_px(UNetConfig(channels=(4,) * n)) for n in (1, 2, 3, 4, 5, 6)] == [8, 8, 16, 32, 64, 128]
+    four = NeedleSegmenter(NeedleUNet(UNetConfig(channels=(2, 2, 2, 2))))
+    five = NeedleSegmenter(NeedleUNet(UNetConfig(channels=(2, 2, 2, 2, 2))))
+    assert four.window_box((192, 192), (90, 100, 90, 100)) == (56, 132, 56, 132)
+    assert five.window_box((192, 192), (90, 100, 90, 100)) == (16, 164, 16, 164)

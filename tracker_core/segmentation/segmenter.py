@@ -42,10 +42,19 @@ DEFAULT_THREADS = 2
 #: ``(row_start, row_stop, col_start, col_stop)`` of a slice, half-open, in pixels.
 Window = tuple[int, int, int, int]
 
-#: Context (px) around a window that goes through the network with it: the U-Net's output at a pixel depends
-#: on its input up to ~ this far (measured on the validation split, with the crop on the pooling grid: 16 px
+#: Context (px) around a window that goes through a four-level network with it: the U-Net's output at a pixel
+#: depends on its input up to ~ this far (measured on the validation split, with the crop on the pooling grid: 16 px
 #: changed the mask at up to 53 pixels of 68 slices, 24 px at 8, 32 px at none (|Δp| ≤ 0.025), 48 px nothing).
+#: Each further level doubles the reach, so the context scales with the network's pooling (:func:`window_context_px`;
+#: a five-level network, measured on 120 `calib` slices: 32 px changed 48 mask pixels in 17 slices, 48 px 7 in 6,
+#: 64 px none, |Δp| ≤ 0.002).
 WINDOW_CONTEXT_PX = 32
+
+
+def window_context_px(config: UNetConfig) -> int:
+    """The context a window needs for a network of ``config``: :data:`WINDOW_CONTEXT_PX` for four levels, doubled
+    per further level, halved per level fewer (at least 8 px)."""
+    return max(8, WINDOW_CONTEXT_PX * config.multiple // 8)
 
 #: Ring (px) of :func:`~tracker_core.segmentation.detections.expected_iou`, the learned segmenter's detection score.
 #: Chosen on the ``calib`` split with the shipped weights (twenty-sixth session): every ring of 1–8 px beat the mean
@@ -116,14 +125,14 @@ class NeedleSegmenter:
 
     def window_box(self, shape: tuple[int, int], window: Window) -> tuple[int, int, int, int]:
         """The part of an image of ``shape`` that goes through the network for ``window``: the window
-        clipped to the image, grown by :data:`WINDOW_CONTEXT_PX` and started on the network's pooling grid
+        clipped to the image, grown by :func:`window_context_px` and started on the network's pooling grid
         (a multiple of ``config.multiple``), as ``(row_start, row_stop, col_start, col_stop)``."""
         h, w = shape
         r0, r1, c0, c1 = (int(v) for v in window)
         r0, r1, c0, c1 = max(r0, 0), min(r1, h), max(c0, 0), min(c1, w)
         if r0 >= r1 or c0 >= c1:
             raise ValueError(f"window {tuple(window)} lies outside the {h}×{w} image")
-        m, ctx = self.config.multiple, WINDOW_CONTEXT_PX
+        m, ctx = self.config.multiple, window_context_px(self.config)
         return (max(r0 - ctx, 0) // m * m, min(r1 + ctx, h), max(c0 - ctx, 0) // m * m, min(c1 + ctx, w))
 
     def probability(self, image: object, kind: str, window: Window | None = None) -> NDArray[np.float32]:
