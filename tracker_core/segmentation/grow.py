@@ -1,9 +1,10 @@
 """Grow a trained :class:`~tracker_core.segmentation.model.NeedleUNet` by one level at the bottom, keeping what it
 computes.
 
-A deeper level doubles the network's reach (the context a pixel's decision sees) at little cost: it works at
-1/16 of the slice's pixels. :func:`add_level` returns the grown network initialised so that, in eval mode, it gives
-*the same output* as the network it grew from (Net2Net's "deeper" transform, Chen et al., ICLR 2016):
+A deeper level doubles the network's reach (the context a pixel's decision sees) at little cost: a fifth level
+works at 1/16 of the slice's side, a 256th of its pixels. :func:`add_level` returns the grown network initialised
+so that, in eval mode, it gives *the same output* as the network it grew from (Net2Net's "deeper" transform,
+Chen et al., ICLR 2016):
 
 * every existing layer keeps its weights (encoder levels, decoders, transposed convolutions, heads);
 * the new encoder level and its transposed convolution start from torch's default initialisation;
