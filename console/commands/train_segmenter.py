@@ -239,6 +239,8 @@ def epoch_count(args: argparse.Namespace) -> int:
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.add_level is not None and not args.init:
+        raise SystemExit("train-segmenter: --add-level grows a trained network: give it one with --init")
     torch.set_num_threads(args.threads)
     progress = not args.no_progress
     if args.smoke:
@@ -264,8 +266,6 @@ def main(args: argparse.Namespace) -> int:
         return _finish(args, net, training, net.config.channels, out, cache, train_ds, val_ds, test_ds, t_data,
                        best_epoch=(training or {}).get("best_epoch", -1))
     init_state = None
-    if args.add_level is not None and not args.init:
-        raise SystemExit("train-segmenter: --add-level grows a trained network: give it one with --init")
     if args.init:
         init_net, _ = load_weights(args.init)
         if args.add_level is not None:

@@ -77,7 +77,7 @@ def test_train_segmenter_grows_a_trained_network_and_says_so(tmp_path: Path) -> 
     common = ["--smoke", "--cache-dir", str(tmp_path / "cache"), "--workers", "1", "--threads", "1", "--no-progress"]
     with pytest.raises(SystemExit, match="--add-level grows a trained network: give it one with --init"):
         cli_main(["train-segmenter", *common, "--add-level", "8", "--out", str(tmp_path / "none")])
-    assert not (tmp_path / "none").exists()
+    assert not (tmp_path / "none").exists() and not (tmp_path / "cache").exists()  # refused before any work
     assert cli_main(["train-segmenter", *common, "--out", str(tmp_path / "small")]) == 0
     assert cli_main(["train-segmenter", *common, "--init", str(tmp_path / "small" / "needle_unet.pt"),
                      "--add-level", "8", "--out", str(tmp_path / "grown")]) == 0
