@@ -132,6 +132,7 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
         "n_retraction_waits": s["n_retraction_waits"],
         "n_retraction_waits_overturned": s["n_retraction_waits_overturned"],
         "n_tip_retreats": s["n_tip_retreats"],
+        "n_tip_backoffs": s["n_tip_backoffs"],
         "n_entry_advances": s["n_entry_advances"],
         "n_kinematic_tips": s["n_kinematic_tips"],
         "n_tip_refiner_failures": s["n_tip_refiner_failures"],

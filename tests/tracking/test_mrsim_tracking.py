@@ -15,10 +15,12 @@ import pytest
 from tracker_core.localization import NeedlePrior, TipOffsetTable, locate_needle
 from tracker_core.segmentation import Detection
 from tracker_core.tracking import (
+    AxisEvent,
     EstimateEvent,
     NeedleLine,
     SlicePlanner,
     ThreeSliceTracker,
+    TrackerConfig,
     calibrate_tip_offset,
 )
 from tracker_core.tracking.tip_offset_calibration import _direction_at_angle, calibration_pose
@@ -117,6 +119,55 @@ def test_tracker_follows_an_insertion_on_simulated_slices() -> None:
     assert np.mean(deep) < 2.0
     kinds = [ev.movement.kind for depth, ev, _ in events[1:] if ev.movement is not None]
     assert kinds.count("forward") >= 2
+
+
+@pytest.mark.slow
+def test_the_backoff_after_a_tip_retreat_keeps_the_tips_bloom_out_of_the_axis() -> None:
+    """TrackerConfig.tip_backoff_after_retreat with the shipped segmenter and refiners: twelve needles 19-37 mm
+    deep, nearly across B0 (as in a Sunram7 breast approach), 9 mm shallower than the prior says (lost insertion
+    steps). The tip cut 6 mm behind the prior's tip lies beyond the needle, the retreat finds it within a step of
+    its end, where the bloom shifts the cross-section off the needle. With the backoff every tip cross-section that
+    gave the first axis lies on the shaft, and the first full estimate's axis is better. Measured when it was
+    written: 1.28° mean (worst 4.2°) against 2.85° (8.45°), tip 1.33 against 1.69 mm, for one more slice."""
+    from tracker_core.segmentation import load_centre_refiner, load_segmenter, load_tip_refiner
+
+    seg, centre, tip_refiner = load_segmenter(), load_centre_refiner(), load_tip_refiner()
+    ph = mrsim.Phantom.breast(seed=5)
+    rng = np.random.default_rng(7)
+    needles = []
+    while len(needles) < 12:
+        d = np.array([0.978, -0.195, 0.079]) + rng.normal(0, 0.15, 3)
+        d /= np.linalg.norm(d)
+        tip = np.array([-45.0, -5.0, -3.0]) + rng.uniform(-10, 10, 3)
+        needle = mrsim.Needle(tip, d, length_mm=150.0, gauge=18)
+        entry = needle.entry_in(ph)
+        if entry is not None and 18 <= float(np.linalg.norm(tip - entry)) <= 40:
+            needles.append((needle, entry, tip, d))
+    errs: dict[bool, list[float]] = {True: [], False: []}
+    for i, (needle, entry, tip, d) in enumerate(needles):
+        for on in (True, False):
+            sim = mrsim.MRSimulator(ph, seed=i + 1)
+            trk = ThreeSliceTracker(seg, TrackerConfig(tip_backoff_after_retreat=on), tip_refiner=tip_refiner,
+                                    centre_refiner=centre)
+            trk.update_prior(NeedlePrior(entry, d, float(np.linalg.norm(tip - entry)) + 9.0))
+            t, first_axis = 0.0, True
+            for _ in range(14):
+                acq = trk.next_acquisitions()[0]
+                res = sim.slice(acq.pose, needle)
+                ev = trk.on_frame(acq.group, res.image, res.T_patient_pixel, t)
+                t += 0.3
+                if isinstance(ev, AxisEvent) and first_axis:
+                    first_axis = False
+                    behind = float((tip - ev.axis.tip_centre_patient) @ d)
+                    if on and trk.tip_retreats_total:
+                        assert trk.tip_backoffs_total == 1 and behind > 3.0, (i, behind)
+                if isinstance(ev, EstimateEvent) and not ev.interim and ev.path == "full":
+                    a = np.asarray(ev.estimate.axis_patient)
+                    errs[on].append(float(np.degrees(np.arccos(min(1.0, abs(float(a @ d)))))))
+                    break
+    assert len(errs[True]) == len(errs[False]) == 12
+    assert np.mean(errs[True]) < 0.75 * np.mean(errs[False]), errs
+    assert max(errs[True]) < max(errs[False]), errs
 
 
 def test_calibration_routine_builds_a_valid_table(tmp_path: Path) -> None:

@@ -1053,6 +1053,63 @@ def test_without_the_tip_retreat_a_needle_shallower_than_predicted_is_never_meas
     assert _tip_cut(trk, prior) == pytest.approx(34.0, abs=0.05)
 
 
+def _tip_centre_depth(trk: ThreeSliceTracker, world: World) -> float:
+    """How far past the real entry, along the real needle, the axis's tip cross-section centre lies."""
+    assert trk.axis is not None
+    return float((trk.axis.tip_centre_patient - world.entry) @ world.direction)
+
+
+def test_a_tip_cross_section_found_by_a_retreat_moves_back_onto_the_shaft_before_it_gives_the_axis() -> None:
+    """TrackerConfig.tip_backoff_after_retreat: the needle ends at 31 mm; the tip cuts at 34 and 31.5 mm see
+    nothing and retreat, and the cut at 29 mm sees it: within one retreat step of where the needle ends, at the
+    tip rather than on the shaft. That detection only ends the search; the tip cut moves the planner's 6 mm
+    ``tip_backoff_mm`` further back, and the axis comes from there."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
+    prior = NeedlePrior(world.entry, world.direction, 40.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(), tip_offset=ZERO, prior=prior)
+    acqs = [_step(trk, world) for _ in range(3)]
+    assert [a.purpose for a, _ in acqs] == ["entry", "tip", "tip"]
+    assert all(isinstance(ev, MissEvent) for _, ev in acqs[1:]) and trk.tip_retreats_total == 2
+    assert _tip_cut(trk, prior) == pytest.approx(29.0, abs=0.05)
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "tip" and ev is None and trk.axis is None  # seen, not used
+    assert trk.tip_backoffs_total == 1 and _tip_cut(trk, prior) == pytest.approx(23.0, abs=0.05)
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "tip" and isinstance(ev, AxisEvent)
+    assert _tip_centre_depth(trk, world) == pytest.approx(23.0, abs=0.3)  # 8 mm behind the real tip
+    est = _track_to_estimate(trk, world)
+    assert not est.interim and est.path == "full" and _tip_error(est, world) < 1.5
+    assert trk.tip_backoffs_total == 1  # an accepted estimate ends the search; the count is kept
+
+    # Off: the detection at the tip gives the axis.
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(tip_backoff_after_retreat=False), tip_offset=ZERO,
+                            prior=prior)
+    for _ in range(4):
+        acq, ev = _step(trk, world)
+    assert acq.purpose == "tip" and isinstance(ev, AxisEvent) and trk.tip_backoffs_total == 0
+    assert _tip_centre_depth(trk, world) > world.depth - 2.5
+
+
+def test_the_backoff_after_a_retreat_is_done_once_per_search() -> None:
+    """A cut moved back by the backoff that then sees nothing retreats as before (2.5 mm), and the needle found
+    there gives the axis as it is: the backoff is not repeated in the same search."""
+    world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
+    prior = NeedlePrior(world.entry, world.direction, 40.0)
+    seg = BlindSpellSegmenter()
+    trk = ThreeSliceTracker(seg, TrackerConfig(), tip_offset=ZERO, prior=prior)
+    for _ in range(4):  # entry; tips at 34 and 31.5 mm: misses, retreats; tip at 29 mm: seen, backoff
+        _step(trk, world)
+    assert trk.tip_backoffs_total == 1 and _tip_cut(trk, prior) == pytest.approx(23.0, abs=0.05)
+    seg.blind = True  # the cut at 23 mm sees nothing (a blind spell)
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "tip" and isinstance(ev, MissEvent) and "shallower than predicted" in ev.reason
+    assert _tip_cut(trk, prior) == pytest.approx(20.5, abs=0.05)
+    seg.blind = False
+    acq, ev = _step(trk, world)
+    assert acq.purpose == "tip" and isinstance(ev, AxisEvent) and trk.tip_backoffs_total == 1
+    assert _tip_centre_depth(trk, world) == pytest.approx(20.5, abs=0.3)
+
+
 def test_the_tip_retreat_stops_short_of_the_entry_cut_and_needs_the_entry_seen() -> None:
     """No needle at all: the entry cross-section misses too, so the tip cut is never moved; and with the entry
     seen but the tip never, the cut stops ``min_cut_gap_mm`` beyond the entry cut after at most
@@ -1109,7 +1166,10 @@ def test_the_cross_section_axis_straightens_a_lopsided_refined_mask() -> None:
     errs = {}
     for fusion in (True, False):
         world = World([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 50.0, seed=11)
-        cfg = TrackerConfig(full_every=1, axis_in_plane_fusion=fusion)
+        # The lobe lengthens the mask, so the estimated tip runs 6-7 mm deep and the next tip cut misses and
+        # retreats; the backoff after a retreat (tested below) would move the cut that found the needle 6 mm
+        # further back, a shorter baseline in one arm or the other: off, so that the arms differ in the fusion only.
+        cfg = TrackerConfig(full_every=1, axis_in_plane_fusion=fusion, tip_backoff_after_retreat=False)
         trk = ThreeSliceTracker(LopsidedSegmenter(), cfg, tip_offset=ZERO, prior=_fk_prior(world, 0.0, 0.0))
         full = [e for e in (_track_to_estimate(trk, world) for _ in range(4)) if not e.interim]
         assert full, "no estimate from a full update"

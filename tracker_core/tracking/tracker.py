@@ -243,6 +243,15 @@ class TrackerConfig:
     or a reset from the prior, ends the search."""
     max_tip_retreats: int = 4
     """At most this many retreats of the tip cut in a row."""
+    tip_backoff_after_retreat: bool = True
+    """A tip cross-section that sees the needle right after a retreat, in the retreated plane, cuts it within
+    about one retreat step of where its artifact ends, the previous cut having seen nothing: at the tip, not on
+    the shaft that ``PlannerConfig.tip_backoff_mm`` keeps the tip cut on. There the tip's bloom, which is not
+    centred on the needle, shifts the cross-section's centre (traced after re-orientations with 9 mm of
+    insertion lost: centres 0.4–0.5 mm beyond the real tip, 0.8–2.3 mm beside the needle, so axes 2–5.4° off on a
+    21 mm baseline, and re-referenced guide joints from them). So that detection only ends the search: the tip
+    cut moves a further ``tip_backoff_mm`` back (never closer to the entry cut than ``min_cut_gap_mm``) and the
+    axis waits for the cross-section there, once per search. Off: the detection is used as it is."""
     entry_advance_step_mm: float = 5.0
     """When a full update's entry cross-section, in the plane planned for it, sees nothing while the tip
     cross-section saw the needle since the entry's previous miss (within ``max_pair_age_s``), the entry cut most
@@ -398,6 +407,10 @@ class ThreeSliceTracker:
         self._tip_retreat_mm = 0.0
         self._tip_retreats = 0
         self._tip_retreats_total = 0
+        #: Whether this search's tip cut has been moved back from where a retreat found the needle, and how
+        #: often that happened since the tracker was made (``TrackerConfig.tip_backoff_after_retreat``).
+        self._tip_backed_off = False
+        self._tip_backoffs_total = 0
         #: How far (mm) the entry cross-section is planned beyond its usual cut, after how many advances.
         self._entry_advance_mm = 0.0
         self._entry_advances = 0
@@ -427,6 +440,12 @@ class ThreeSliceTracker:
         """How many times the tip cross-section was moved back toward the entry (a needle shallower than
         predicted) since the tracker was made."""
         return self._tip_retreats_total
+
+    @property
+    def tip_backoffs_total(self) -> int:
+        """How many times a tip cross-section that found the needle after a retreat was moved a further
+        ``tip_backoff_mm`` back onto the shaft before its centre was used (``tip_backoff_after_retreat``)."""
+        return self._tip_backoffs_total
 
     @property
     def entry_advances_total(self) -> int:
@@ -612,6 +631,27 @@ class ThreeSliceTracker:
     def _end_tip_retreat(self) -> None:
         self._tip_retreat_mm = 0.0
         self._tip_retreats = 0
+        self._tip_backed_off = False
+
+    def _tip_backoff(self, T: FloatArray, shape: tuple[int, int]) -> bool:
+        """After a tip cross-section in the plane a retreat planned saw the needle: move the tip cut a further
+        ``PlannerConfig.tip_backoff_mm`` back, onto the shaft, for a retry (``tip_backoff_after_retreat``; once per
+        search). False, and nothing changed, if the detection is to be used as it is: no retreat in this search,
+        the frame from another plane, the backoff done already, or the cut unable to move back by 1 mm."""
+        c = self.config
+        if (not c.tip_backoff_after_retreat or self._path != "full" or self._tip_retreats == 0
+                or self._tip_backed_off):
+            return False
+        plans = self._plans_now_and_next(tip_retreat_mm=self._tip_retreat_mm + self.planner.config.tip_backoff_mm)
+        if plans is None:
+            return False
+        now, nxt = plans
+        if not self._in_plane(T, shape, now.tip) or nxt.tip_cut_mm > now.tip_cut_mm - 1.0:
+            return False
+        self._tip_retreat_mm += now.tip_cut_mm - nxt.tip_cut_mm
+        self._tip_backed_off = True
+        self._tip_backoffs_total += 1
+        return True
 
     def _tip_retreat(self, T: FloatArray, shape: tuple[int, int], t: float) -> str:
         """After a tip cross-section miss: move the tip cut back toward the entry if this cycle's entry
@@ -691,6 +731,10 @@ class ThreeSliceTracker:
             self._retry(purpose)
             return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         det, centre = hit
+        if purpose == "tip" and self._tip_backoff(T, (int(img.shape[0]), int(img.shape[1]))):
+            self._misses = 0  # the needle was seen
+            self._retry("tip")  # the cross-section behind the tip, on the shaft, gives the axis
+            return None
         refined = False
         if self.centre_refiner is not None and prob is not None:
             centre, refined = self._refine_centre(centre, img, prob, T, needle)
