@@ -24,7 +24,11 @@ def _run(tmp_path: Any, across: bool) -> tuple[dict[str, Any], list[dict[str, An
     is deep enough; before that, after the 2nd, 4th and 6th estimates, the insertion's next 12 steps are lost each
     time. By the counts the travel then ends 3-5 mm short of the target (its depth along the re-oriented line
     differs from the plan's), beyond the 3 mm tolerance; the re-reference may give back 16 steps (4 mm,
-    ``insertion_reref_max_steps``). The steps lost since the guide last moved are far fewer than its 1 mm minimum."""
+    ``insertion_reref_max_steps``). The steps lost since the guide last moved are far fewer than its 1 mm minimum.
+    After each re-orientation the tip cut, planned 9 mm too deep, misses and retreats; before the tracker moved a
+    retreat's find back onto the shaft (``TrackerConfig.tip_backoff_after_retreat``), the five-level segmenter's
+    detection of the tip's bloom there gave first axes 5-14° off, and the loop retracted four times instead of
+    reaching the end of the travel (one CI run, and both of two runs side by side)."""
     sc = Scenario(seed=5, lesion=LesionSpec(kind="box", center_patient_mm=(20.2, -18.7, 1.0)), target_tolerance_mm=3.0,
                   step_rate_loaded_hz=200.0, step_rate_unloaded_hz=400.0, volume_duration_s=1.0, max_time_s=300.0,
                   faults=(FaultSpec("skip", after_state="planned", params={"joint": "pitch", "steps": 12}),
