@@ -95,13 +95,16 @@ def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: st
         while w.state is State.TRACKING and len(estimates) < updates and time.time() - t0 < 60:
             w.step()
         truth = suite.robot.truth()
+        trk = proc.tracker
+        searched = {"n_tip_retreats": 0 if trk is None else trk.tip_retreats_total,
+                    "n_tip_backoffs": 0 if trk is None else trk.tip_backoffs_total}
         w.stop()
     finally:
         suite.stop()
     tip_true = np.asarray(truth.tip_patient_mm)
     d_true = np.asarray(truth.T_patient_guide[:3, 2])
     row: dict[str, Any] = {"seed": seed, "draw": draw, "depth_mm": depth_mm, "n_estimates": len(estimates),
-                           "truth_tip_patient_mm": tip_true.tolist()}
+                           "truth_tip_patient_mm": tip_true.tolist(), **searched}
     if estimates:
         e = estimates[-1]
         tip = np.asarray(e.tip_patient)

@@ -26,15 +26,6 @@ from torch import nn
 from .model import NeedleUNet, UNetConfig
 
 
-def _bottom_features(model: NeedleUNet, x: torch.Tensor) -> torch.Tensor:
-    """The encoder's deepest output (what the first decoder up-samples), eval mode."""
-    for i, blk in enumerate(model.down):
-        if i > 0:
-            x = model.pool(x)
-        x = blk(x)
-    return x
-
-
 def _identity_conv(conv: nn.Conv2d, offset: int, channels: int) -> None:
     """Zero ``conv`` and make output ``i`` copy input ``offset + i`` (a centred unit tap; exact at borders)."""
     with torch.no_grad():
@@ -73,7 +64,7 @@ def add_level(model: NeedleUNet, channels: int, sample: torch.Tensor) -> NeedleU
     was_training = model.training
     model.eval()
     with torch.no_grad():
-        feats = _bottom_features(model, sample.to(torch.float32))
+        feats = model.encode(sample.to(torch.float32))[-1]
     model.train(was_training)
     mean = feats.mean(dim=(0, 2, 3))
     var = feats.var(dim=(0, 2, 3), unbiased=False)

@@ -78,14 +78,20 @@ class NeedleUNet(nn.Module):
             self.dec.append(_block(2 * ch[lvl - 1], ch[lvl - 1]))
         self.head = nn.Conv2d(ch[0], self.config.out_channels, 1)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        skips: list[torch.Tensor] = []
+    def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """The encoder's output at every level, full resolution first; the last is the bottom, which the first
+        decoder block up-samples."""
+        feats: list[torch.Tensor] = []
         for i, blk in enumerate(self.down):
             if i > 0:
                 x = self.pool(x)
             x = blk(x)
-            skips.append(x)
-        skips.pop()
+            feats.append(x)
+        return feats
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = self.encode(x)
+        x = skips.pop()
         for up, dec in zip(self.up, self.dec, strict=True):
             x = up(x)
             x = dec(torch.cat([x, skips.pop()], dim=1))
