@@ -5,7 +5,9 @@ Each trial: a fresh simulated suite (phantom seed and a lesion target varying wi
 pre-op flow, the initial 10 mm insertion, a manual insertion to the trial's depth, then tracking with
 ``act_on_estimates=False`` until ``updates`` estimates (default 3) have arrived; the last one is scored.
 A drawn lesion whose plan is refused is replaced by the next draw for the same depth (``refused_draws``
-in the trial's row). Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
+in the trial's row). Each row also counts the tracker's searches for a needle shallower than predicted
+(``n_tip_retreats``, ``n_tip_backoffs``: docs/tracking.md).
+Options: ``trials=11``, ``updates=3``, ``segmenter=PATH|classical``, ``axis_in_plane_fusion=0|1``
 (``ProcedureConfig.axis_in_plane_fusion``; default: its default, on), ``tip_refiner=none|PATH``
 (``ProcedureConfig.tip_refiner``; default: the shipped refiner with the shipped segmenter), ``centre_refiner=none|PATH``
 (the same for ``ProcedureConfig.centre_refiner``).
