@@ -29,8 +29,9 @@ def _run(tmp_path: Any, across: bool, attempt: int = 0) -> tuple[dict[str, Any],
     retreat's find back onto the shaft (``TrackerConfig.tip_backoff_after_retreat``), the five-level segmenter's
     detection of the tip's bloom there gave first axes 5-14° off, and the loop retracted four times instead of
     reaching the end of the travel (one CI run, and both of two runs side by side). With 12 steps lost each time
-    and the better axes the travel ended 2.8-3.9 mm short (seven runs), once within the tolerance, where the trial
-    is reached at the end of the travel and neither rule is asked: 13 steps put it 5.0 mm short (two runs).
+    the travel ended 3.4-3.9 mm short in seven runs (two of them with the backoff), and 2.8 mm short in a CI run
+    with it: within the tolerance, where the trial is reached at the end of the travel and neither rule is asked.
+    13 steps put it 5.0 mm short (two runs).
     Where a run still ends within reach (which burst lands in which motion follows the loop's timing) it shows
     neither rule, and the test runs it once more (``attempt``)."""
     sc = Scenario(seed=5, lesion=LesionSpec(kind="box", center_patient_mm=(20.2, -18.7, 1.0)), target_tolerance_mm=3.0,
