@@ -322,7 +322,7 @@ def _finish(args: argparse.Namespace, model: NeedleUNet, training: dict[str, obj
         "min_area_px": seg.kind_min_area_px or seg.min_area_px,
         "threshold_calibration_val": calibration, "validation_split": args.val_split, "group_px": seg.group_px,
         "score_ring_px": seg.score_ring_px,
-        "data": {"train": n_train, "val": n_val, "test": n_test, "generation_s": round(t_data, 1),
+        "data": {"train": n_train, args.val_split: n_val, "test": n_test, "generation_s": round(t_data, 1),
                  "kinds_train": {k: train_ds.kinds.count(k) for k in ("axial", "refined")},
                  "needle_free_train": int(sum(1 for m in train_ds.masks if not m.any()))},
         "splits": split_ranges_dict(),

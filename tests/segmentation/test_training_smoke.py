@@ -65,7 +65,7 @@ def test_train_segmenter_can_calibrate_on_the_calibration_split(tmp_path: Path) 
                    str(tmp_path / "cache"), "--workers", "1", "--threads", "1", "--no-progress"])
     assert rc == 0
     card = json.loads((out / "model_card.json").read_text())
-    assert card["validation_split"] == "calib" and card["data"]["val"] == 8
+    assert card["validation_split"] == "calib" and card["data"]["calib"] == 8 and "val" not in card["data"]
     calib = json.loads((tmp_path / "cache" / "smoke" / "calib_8_coco.json").read_text())
     assert {im["meta"]["split"] for im in calib["images"]} == {"calib"}
     assert not (tmp_path / "cache" / "smoke" / "val_8_coco.json").exists()

@@ -47,7 +47,8 @@ Window = tuple[int, int, int, int]
 #: changed the mask at up to 53 pixels of 68 slices, 24 px at 8, 32 px at none (|Δp| ≤ 0.025), 48 px nothing).
 #: Each further level doubles the reach, so the context scales with the network's pooling (:func:`window_context_px`;
 #: a five-level network, measured on 120 `calib` slices: 32 px changed 48 mask pixels in 17 slices, 48 px 7 in 6,
-#: 64 px none, |Δp| ≤ 0.002).
+#: 64 px none, |Δp| ≤ 0.002; the six-level one, the same way: 32 px 169 pixels in 19 slices, 48 px 5 in 2, 64 px
+#: none (|Δp| ≤ 0.012), 96 px identical maps. The rule's 128 px for six levels is on the safe side of that).
 WINDOW_CONTEXT_PX = 32
 
 
@@ -55,6 +56,7 @@ def window_context_px(config: UNetConfig) -> int:
     """The context a window needs for a network of ``config``: :data:`WINDOW_CONTEXT_PX` for four levels, doubled
     per further level, halved per level fewer (at least 8 px)."""
     return max(8, WINDOW_CONTEXT_PX * config.multiple // 8)
+
 
 #: Ring (px) of :func:`~tracker_core.segmentation.detections.expected_iou`, the learned segmenter's detection score.
 #: Chosen on the ``calib`` split with the shipped weights (twenty-sixth session): every ring of 1–8 px beat the mean
