@@ -133,6 +133,7 @@ def _report(proc: BiopsyProcedure, state: State, refusals: list[str], truth: dic
         "n_retraction_waits_overturned": s["n_retraction_waits_overturned"],
         "n_tip_retreats": s["n_tip_retreats"],
         "n_tip_backoffs": s["n_tip_backoffs"],
+        "n_tip_sections_refused": s["n_tip_sections_refused"],
         "n_entry_advances": s["n_entry_advances"],
         "n_kinematic_tips": s["n_kinematic_tips"],
         "n_tip_refiner_failures": s["n_tip_refiner_failures"],

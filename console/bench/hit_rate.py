@@ -114,6 +114,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                "n_updates": rep["n_updates"], "n_corrections": rep["n_corrections"],
                                "n_retractions": rep["n_retractions"], "n_tip_retreats": rep["n_tip_retreats"],
                                "n_tip_backoffs": rep["n_tip_backoffs"],
+                               "n_tip_sections_refused": rep["n_tip_sections_refused"],
                                "n_entry_advances": rep["n_entry_advances"],
                                "n_reorients_redone": rep["n_reorients_redone"],
                                "n_insertion_rerefs": rep["n_insertion_rerefs"],

@@ -99,7 +99,8 @@ def _one_draw(seed: int, draw: int, depth_mm: float, updates: int, segmenter: st
         truth = suite.robot.truth()
         trk = proc.tracker
         searched = {"n_tip_retreats": 0 if trk is None else trk.tip_retreats_total,
-                    "n_tip_backoffs": 0 if trk is None else trk.tip_backoffs_total}
+                    "n_tip_backoffs": 0 if trk is None else trk.tip_backoffs_total,
+                    "n_tip_sections_refused": 0 if trk is None else trk.tip_sections_refused_total}
         w.stop()
     finally:
         suite.stop()

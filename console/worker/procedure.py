@@ -1590,6 +1590,7 @@ class BiopsyProcedure:
             "n_frames_skipped": self.n_frames_skipped,
             "n_tip_retreats": 0 if self.tracker is None else self.tracker.tip_retreats_total,
             "n_tip_backoffs": 0 if self.tracker is None else self.tracker.tip_backoffs_total,
+            "n_tip_sections_refused": 0 if self.tracker is None else self.tracker.tip_sections_refused_total,
             "n_entry_advances": 0 if self.tracker is None else self.tracker.entry_advances_total,
             "n_kinematic_tips": self.n_kinematic_tips,
             # Slices the learned refiners could not read (the tip's table offset / the mask's centroid was used).

@@ -41,6 +41,8 @@ def test_closed_loop_acts_on_the_images_and_ends_inside_the_lesion_or_safely(tmp
     assert rep["n_tip_retreats"] == len(retreats)
     advances = [r for r in records if r["event"] == "Fault" and "entry cross-section moves to" in r["reason"]]
     assert rep["n_entry_advances"] == len(advances)
+    refused = [r for r in records if r["event"] == "Fault" and "not the needle's shaft" in r["reason"]]
+    assert rep["n_tip_sections_refused"] == len(refused)
     # Every retraction held for the axis's re-estimate is logged as a hold saying so, and counted.
     waits = [r for r in records if r["event"] == "CorrectionApplied" and r["action"] == "hold"
              and str(r.get("detail", {}).get("reason", "")).startswith("retraction waits for the next update")]

@@ -1144,6 +1144,70 @@ def test_the_tip_retreat_stops_short_of_the_entry_cut_and_needs_the_entry_seen()
             TrackerConfig(**bad)  # type: ignore[arg-type]
 
 
+class ThickNeedleWorld(World):
+    """A needle whose artifact is 7 mm across (36 mm² in a cross-section): room for a dark speck a few pixels in
+    size that the segmenter still detects."""
+
+    def acquire(self, acq: Acquisition) -> tuple[np.ndarray, np.ndarray, float]:
+        img, T = render_slice(acq.pose, self.entry, self.tip, radius_mm=3.5, rng=self.rng, blobs=self.blobs)
+        self.t += 0.289
+        return img, T, self.t
+
+
+def _speck_beside_the_first_tip_cut(fraction: float) -> tuple[ThreeSliceTracker, ThickNeedleWorld,
+                                                                list[tuple[Acquisition, TrackerEvent | None]]]:
+    """The needle ends at 31 mm, the FK says 40: the first tip cut (34 mm) lies beyond the needle, and a dark
+    speck (a sphere of 2.4 mm radius) sits 2.5 mm beside the predicted crossing there, well inside the ROI."""
+    world = ThickNeedleWorld([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
+    prior = NeedlePrior(world.entry, world.direction, 40.0)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(tip_section_min_area_fraction=fraction),
+                            tip_offset=ZERO, prior=prior)
+    tip = next(a for a in trk.next_acquisitions() if a.purpose == "tip")
+    side = unit(np.cross(world.direction, [0.0, 0.0, 1.0]))
+    world.blobs = ((tip.pose.position + 2.5 * side, 2.4),)
+    return trk, world, [_step(trk, world) for _ in range(2)]
+
+
+def _axis_off_deg(trk: ThreeSliceTracker, world: World) -> float:
+    assert trk.axis is not None
+    return float(np.degrees(np.arccos(np.clip(abs(float(trk.axis.direction_patient @ world.direction)), 0, 1))))
+
+
+def test_a_tip_cross_section_much_smaller_than_the_entrys_is_refused_and_the_tip_cut_retreats() -> None:
+    """TrackerConfig.tip_section_min_area_fraction: the speck's 9 mm² against the entry's 36 mm² is not the
+    needle's shaft. It is refused like a cut that saw nothing: the tip cut retreats, finds the needle, and the axis
+    and tip are the needle's. Switched off, the speck gives the axis (4° off) and the tip lands 3 mm from the needle's
+    (the failure traced in the twenty-ninth session, 2.7 mm beside a needle the network could not see)."""
+    trk, world, acqs = _speck_beside_the_first_tip_cut(0.4)
+    (a0, e0), (a1, e1) = acqs
+    assert a0.purpose == "entry" and e0 is None
+    entry_obs = trk._cross["entry"]
+    assert entry_obs.area_mm2 == pytest.approx(entry_obs.n_pixels * 1.5 * 1.5)
+    assert a1.purpose == "tip" and isinstance(e1, MissEvent) and trk.axis is None
+    assert "not the needle's shaft, refused" in e1.reason and "9.0 mm²" in e1.reason
+    assert "shallower than predicted" in e1.reason and trk.tip_retreats_total == 1
+    est = _track_to_estimate(trk, world)
+    assert not est.interim and _tip_error(est, world) < 1.0 and _axis_off_deg(trk, world) < 1.0
+
+    trk, world, acqs = _speck_beside_the_first_tip_cut(0.0)
+    assert isinstance(acqs[1][1], AxisEvent) and trk.tip_retreats_total == 0
+    assert _axis_off_deg(trk, world) > 3.0
+    est = _track_to_estimate(trk, world)
+    assert _tip_error(est, world) > 2.0
+
+
+def test_the_tip_sections_area_check_needs_a_recent_entry_and_a_valid_fraction() -> None:
+    """With the entry cross-section older than ``max_pair_age_s`` there is nothing to compare with: the speck is
+    taken (the pair is then too old for an axis, so nothing follows from it). Fractions outside [0, 1) are refused."""
+    trk, _, _ = _speck_beside_the_first_tip_cut(0.4)
+    assert trk._small_tip_section(9.0, trk._cross["entry"].acquired_at + trk.config.max_pair_age_s + 0.1) == ""
+    assert trk._small_tip_section(9.0, trk._cross["entry"].acquired_at + 1.0) != ""
+    assert trk._small_tip_section(15.0, trk._cross["entry"].acquired_at + 1.0) == ""  # 42 % of 36 mm²
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(TrackerError, match="tip_section_min_area_fraction"):
+            TrackerConfig(tip_section_min_area_fraction=bad)
+
+
 class LopsidedSegmenter(ThresholdSegmenter):
     """Refined masks grow a side lobe along one half of the needle (as real artifacts' masks can), so the mask's
     centre line tilts in the slice; cross-sections are as usual."""

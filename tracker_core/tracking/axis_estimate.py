@@ -36,6 +36,9 @@ class CrossSectionObservation:
     centre_sigma_mm: float | None = None
     """1-σ error of ``centre_patient`` in the slice's plane (mm), if the caller knows it (the tracker: the centre
     refiner's crossing, or the mask's centroid where the refiner could not read the slice)."""
+    area_mm2: float | None = None
+    """The mask's area in the slice's plane (mm²: ``n_pixels`` times the pixel's area), if the caller knows the
+    pixel spacing (the tracker does)."""
 
 
 @dataclass(frozen=True)

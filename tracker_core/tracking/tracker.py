@@ -263,6 +263,18 @@ class TrackerConfig:
     (a reset from the prior); 0 switches it off."""
     max_entry_advances: int = 3
     """At most this many advances of the entry cut since the guide last moved."""
+    tip_section_min_area_fraction: float = 0.3
+    """A full update's tip cross-section detection whose area is less than this fraction of the entry
+    cross-section's, seen within ``max_pair_age_s``, is not taken as the needle: the frame counts as a miss, and
+    the tip cut retreats as after one that saw nothing (``tip_retreat_step_mm``). Both cuts are normal to the same
+    predicted needle, so its shaft gives them about the same artifact; a much smaller one is a dark speck beside
+    the needle, or the needle's very end at the slab's edge, whose centre a retreat replaces with one on the shaft
+    either way. Measured in the thirtieth session (docs/benchmarks.md, "Tip cross-section area"): of the tip
+    cross-sections with an entry to compare, 446 in 25 + 25 hit-rate biopsies (box, sphere) and 50 in 44
+    tip-accuracy trials with the shipped segmenter, and 55 in the same trials with the six-level candidate, all but
+    two had at least 0.42 of the entry's area (0.59 in the tip-accuracy trials); the two were 4–6 px detections
+    scored 0.65–0.67 at 0.19–0.20 of it, one of them 2.7 mm beside a needle the network could not see there,
+    which turned the axis 4.1° and left the tip 4.3 mm off. 0 switches the check off."""
     b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
     def __post_init__(self) -> None:
@@ -286,6 +298,9 @@ class TrackerConfig:
             raise TrackerError(f"entry_advance_step_mm must be finite and >= 0, got {self.entry_advance_step_mm}")
         if self.max_entry_advances < 0:
             raise TrackerError(f"max_entry_advances must be >= 0, got {self.max_entry_advances}")
+        if not (np.isfinite(self.tip_section_min_area_fraction) and 0 <= self.tip_section_min_area_fraction < 1):
+            raise TrackerError(f"tip_section_min_area_fraction must be in [0, 1), got "
+                               f"{self.tip_section_min_area_fraction}")
 
 
 @dataclass(frozen=True)
@@ -339,6 +354,11 @@ class MissEvent:
 
 
 TrackerEvent = AxisEvent | EstimateEvent | MissEvent
+
+
+def _pixel_area_mm2(T: FloatArray) -> float:
+    """The area (mm²) of one pixel of the slice whose pixel → patient transform is ``T``."""
+    return float(np.linalg.norm(np.cross(T[:3, 0], T[:3, 1])))
 
 
 def _plane_of(T: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -411,6 +431,7 @@ class ThreeSliceTracker:
         #: often that happened since the tracker was made (``TrackerConfig.tip_backoff_after_retreat``).
         self._tip_backed_off = False
         self._tip_backoffs_total = 0
+        self._tip_sections_refused_total = 0
         #: How far (mm) the entry cross-section is planned beyond its usual cut, after how many advances.
         self._entry_advance_mm = 0.0
         self._entry_advances = 0
@@ -446,6 +467,12 @@ class ThreeSliceTracker:
         """How many times a tip cross-section that found the needle after a retreat was moved a further
         ``tip_backoff_mm`` back onto the shaft before its centre was used (``tip_backoff_after_retreat``)."""
         return self._tip_backoffs_total
+
+    @property
+    def tip_sections_refused_total(self) -> int:
+        """How many tip cross-section detections were refused as too small to be the needle's shaft
+        (``TrackerConfig.tip_section_min_area_fraction``) since the tracker was made."""
+        return self._tip_sections_refused_total
 
     @property
     def entry_advances_total(self) -> int:
@@ -731,6 +758,14 @@ class ThreeSliceTracker:
             self._retry(purpose)
             return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         det, centre = hit
+        area = int(np.count_nonzero(det.mask)) * _pixel_area_mm2(T)
+        if purpose == "tip":
+            small = self._small_tip_section(area, t)
+            if small:
+                self._tip_sections_refused_total += 1
+                why = small + self._tip_retreat(T, (int(img.shape[0]), int(img.shape[1])), t)
+                self._retry(purpose)
+                return self._miss(purpose, f"{purpose} cross-section: {why}", t)
         if purpose == "tip" and self._tip_backoff(T, (int(img.shape[0]), int(img.shape[1]))):
             self._misses = 0  # the needle was seen
             self._retry("tip")  # the cross-section behind the tip, on the shaft, gives the axis
@@ -742,7 +777,7 @@ class ThreeSliceTracker:
         if purpose == "entry":
             self._entry_missed_at = None
         self._cross[purpose] = CrossSectionObservation(purpose, centre, n, int(np.count_nonzero(det.mask)),
-                                                       float(det.score), t, self._centre_sigma_of(refined))
+                                                       float(det.score), t, self._centre_sigma_of(refined), area)
         e, tp = self._cross.get("entry"), self._cross.get("tip")
         if e is None or tp is None or abs(e.acquired_at - tp.acquired_at) > self.config.max_pair_age_s:
             return None
@@ -761,6 +796,19 @@ class ThreeSliceTracker:
         self._axis_baseline_mm = ax.baseline_mm
         self._misses = 0
         return AxisEvent(ax, t)
+
+    def _small_tip_section(self, area_mm2: float, t: float) -> str:
+        """Why a tip cross-section detection of ``area_mm2`` is too small to be the needle's shaft
+        (``TrackerConfig.tip_section_min_area_fraction`` of the entry cross-section seen within ``max_pair_age_s``),
+        or "" if it is not (or there is no such entry to compare with)."""
+        c = self.config
+        e = self._cross.get("entry")
+        if (c.tip_section_min_area_fraction <= 0 or e is None or e.area_mm2 is None or e.area_mm2 <= 0
+                or abs(t - e.acquired_at) > c.max_pair_age_s
+                or area_mm2 >= c.tip_section_min_area_fraction * e.area_mm2):
+            return ""
+        return (f"the detection's {area_mm2:.1f} mm² is {area_mm2 / e.area_mm2:.0%} of the entry cross-section's "
+                f"{e.area_mm2:.1f} mm² (< {c.tip_section_min_area_fraction:.0%}): not the needle's shaft, refused")
 
     def _segment(self, img: NDArray[np.generic], T: FloatArray, needle: NeedleLine, kind: str
                  ) -> Sequence[DetectionLike]:
