@@ -47,8 +47,9 @@ Window = tuple[int, int, int, int]
 #: changed the mask at up to 53 pixels of 68 slices, 24 px at 8, 32 px at none (|Δp| ≤ 0.025), 48 px nothing).
 #: Each further level doubles the reach, so the context scales with the network's pooling (:func:`window_context_px`;
 #: a five-level network, measured on 120 `calib` slices: 32 px changed 48 mask pixels in 17 slices, 48 px 7 in 6,
-#: 64 px none, |Δp| ≤ 0.002; the six-level one, the same way: 32 px 169 pixels in 19 slices, 48 px 5 in 2, 64 px
-#: none (|Δp| ≤ 0.012), 96 px identical maps. The rule's 128 px for six levels is on the safe side of that).
+#: 64 px none, |Δp| ≤ 0.002; a six-level one (shipped since the thirtieth session), the same way: 32 px 169 pixels
+#: in 19 slices, 48 px 5 in 2, 64 px none (|Δp| ≤ 0.012), 96 px identical maps. The rule's 128 px for six levels is
+#: on the safe side of that).
 WINDOW_CONTEXT_PX = 32
 
 
