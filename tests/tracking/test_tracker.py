@@ -1154,14 +1154,16 @@ class ThickNeedleWorld(World):
         return img, T, self.t
 
 
-def _speck_beside_the_first_tip_cut(fraction: float) -> tuple[ThreeSliceTracker, ThickNeedleWorld,
-                                                                list[tuple[Acquisition, TrackerEvent | None]]]:
+def _speck_beside_the_first_tip_cut(fraction: float | None = None
+                                    ) -> tuple[ThreeSliceTracker, ThickNeedleWorld,
+                                               list[tuple[Acquisition, TrackerEvent | None]]]:
     """The needle ends at 31 mm, the FK says 40: the first tip cut (34 mm) lies beyond the needle, and a dark
-    speck (a sphere of 2.4 mm radius) sits 2.5 mm beside the predicted crossing there, well inside the ROI."""
+    speck (a sphere of 2.4 mm radius) sits 2.5 mm beside the predicted crossing there, well inside the ROI.
+    ``fraction``: ``tip_section_min_area_fraction`` (None: the default)."""
     world = ThickNeedleWorld([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
     prior = NeedlePrior(world.entry, world.direction, 40.0)
-    trk = ThreeSliceTracker(ThresholdSegmenter(), TrackerConfig(tip_section_min_area_fraction=fraction),
-                            tip_offset=ZERO, prior=prior)
+    cfg = TrackerConfig() if fraction is None else TrackerConfig(tip_section_min_area_fraction=fraction)
+    trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior)
     tip = next(a for a in trk.next_acquisitions() if a.purpose == "tip")
     side = unit(np.cross(world.direction, [0.0, 0.0, 1.0]))
     world.blobs = ((tip.pose.position + 2.5 * side, 2.4),)
@@ -1174,11 +1176,12 @@ def _axis_off_deg(trk: ThreeSliceTracker, world: World) -> float:
 
 
 def test_a_tip_cross_section_much_smaller_than_the_entrys_is_refused_and_the_tip_cut_retreats() -> None:
-    """TrackerConfig.tip_section_min_area_fraction: the speck's 9 mm² against the entry's 36 mm² is not the
-    needle's shaft. It is refused like a cut that saw nothing: the tip cut retreats, finds the needle, and the axis
-    and tip are the needle's. Switched off, the speck gives the axis (4° off) and the tip lands 3 mm from the needle's
-    (the failure traced in the twenty-ninth session, 2.7 mm beside a needle the network could not see)."""
-    trk, world, acqs = _speck_beside_the_first_tip_cut(0.4)
+    """TrackerConfig.tip_section_min_area_fraction (the default, 0.3): the speck's 9 mm² against the entry's 36 mm² is
+    not the needle's shaft. It is refused like a cut that saw nothing: the tip cut retreats, finds the needle, and the
+    axis and tip are the needle's. Switched off, the speck gives the axis (4° off) and the tip lands 3 mm from the
+    needle's (the failure traced in the twenty-ninth session, 2.7 mm beside a needle the network could not see)."""
+    assert TrackerConfig().tip_section_min_area_fraction == 0.3
+    trk, world, acqs = _speck_beside_the_first_tip_cut()
     (a0, e0), (a1, e1) = acqs
     assert a0.purpose == "entry" and e0 is None
     entry_obs = trk._cross["entry"]
@@ -1199,7 +1202,7 @@ def test_a_tip_cross_section_much_smaller_than_the_entrys_is_refused_and_the_tip
 def test_the_tip_sections_area_check_needs_a_recent_entry_and_a_valid_fraction() -> None:
     """With the entry cross-section older than ``max_pair_age_s`` there is nothing to compare with: the speck is
     taken (the pair is then too old for an axis, so nothing follows from it). Fractions outside [0, 1) are refused."""
-    trk, _, _ = _speck_beside_the_first_tip_cut(0.4)
+    trk, _, _ = _speck_beside_the_first_tip_cut()
     assert trk._small_tip_section(9.0, trk._cross["entry"].acquired_at + trk.config.max_pair_age_s + 0.1) == ""
     assert trk._small_tip_section(9.0, trk._cross["entry"].acquired_at + 1.0) != ""
     assert trk._small_tip_section(15.0, trk._cross["entry"].acquired_at + 1.0) == ""  # 42 % of 36 mm²
