@@ -915,7 +915,13 @@ class BiopsyProcedure:
     def _advance(self, ctx: WorkerContext, step_mm: float, to_go_mm: float) -> None:
         """Insert ``step_mm`` towards a target ``to_go_mm`` ahead, within the insertion joint's travel (by the
         controller's counts; it refuses anything beyond): what is left is inserted, and a target beyond the
-        travel ends the procedure safely, saying by how much."""
+        travel ends the procedure safely, saying by how much.
+
+        The insertion re-reference (``_rereference_insertion``) is tried before this in the final approach only.
+        Far from the target the needle is imaged once per position, so the estimates of it held still that the
+        re-reference needs are missing, and with the defaults it could not bridge the gap anyway: it gives back at
+        most ``insertion_reref_max_steps`` (4 mm), less than the ``insert_step_mm + final_approach_margin_mm``
+        (7 mm) that a target this far ahead lies beyond."""
         links = self._need_links()
         js = links.robot.joint_state
         if js is None:
