@@ -1154,11 +1154,11 @@ class ThickNeedleWorld(World):
         return img, T, self.t
 
 
-def _speck_beside_the_first_tip_cut(fraction: float | None = None
+def _speck_beside_the_first_tip_cut(fraction: float | None = None, radius_mm: float = 2.4
                                     ) -> tuple[ThreeSliceTracker, ThickNeedleWorld,
                                                list[tuple[Acquisition, TrackerEvent | None]]]:
     """The needle ends at 31 mm, the FK says 40: the first tip cut (34 mm) lies beyond the needle, and a dark
-    speck (a sphere of 2.4 mm radius) sits 2.5 mm beside the predicted crossing there, well inside the ROI.
+    speck (a sphere of ``radius_mm``) sits 2.5 mm beside the predicted crossing there, well inside the ROI.
     ``fraction``: ``tip_section_min_area_fraction`` (None: the default)."""
     world = ThickNeedleWorld([-30.0, 20.0, 10.0], [0.9, -0.2, -0.5], 31.0, seed=21)
     prior = NeedlePrior(world.entry, world.direction, 40.0)
@@ -1166,7 +1166,7 @@ def _speck_beside_the_first_tip_cut(fraction: float | None = None
     trk = ThreeSliceTracker(ThresholdSegmenter(), cfg, tip_offset=ZERO, prior=prior)
     tip = next(a for a in trk.next_acquisitions() if a.purpose == "tip")
     side = unit(np.cross(world.direction, [0.0, 0.0, 1.0]))
-    world.blobs = ((tip.pose.position + 2.5 * side, 2.4),)
+    world.blobs = ((tip.pose.position + 2.5 * side, radius_mm),)
     return trk, world, [_step(trk, world) for _ in range(2)]
 
 
@@ -1176,11 +1176,11 @@ def _axis_off_deg(trk: ThreeSliceTracker, world: World) -> float:
 
 
 def test_a_tip_cross_section_much_smaller_than_the_entrys_is_refused_and_the_tip_cut_retreats() -> None:
-    """TrackerConfig.tip_section_min_area_fraction (the default, 0.3): the speck's 9 mm² against the entry's 36 mm² is
+    """TrackerConfig.tip_section_min_area_fraction (the default, 0.5): the speck's 9 mm² against the entry's 36 mm² is
     not the needle's shaft. It is refused like a cut that saw nothing: the tip cut retreats, finds the needle, and the
     axis and tip are the needle's. Switched off, the speck gives the axis (4° off) and the tip lands 3 mm from the
     needle's (the failure traced in the twenty-ninth session, 2.7 mm beside a needle the network could not see)."""
-    assert TrackerConfig().tip_section_min_area_fraction == 0.3
+    assert TrackerConfig().tip_section_min_area_fraction == 0.5
     trk, world, acqs = _speck_beside_the_first_tip_cut()
     (a0, e0), (a1, e1) = acqs
     assert a0.purpose == "entry" and e0 is None
@@ -1199,13 +1199,32 @@ def test_a_tip_cross_section_much_smaller_than_the_entrys_is_refused_and_the_tip
     assert _tip_error(est, world) > 2.0
 
 
+def test_a_detection_beyond_the_tip_at_four_tenths_of_the_entrys_area_is_refused() -> None:
+    """The thirty-fourth session's measurement behind the default of 0.5 (it was 0.3): cuts beyond the real tip found
+    detections of 0.35–0.42 of the entry's area 3–5 mm beside the needle (its bloom), the shaft's cuts at least 0.46.
+    A speck of 13.5 mm² (0.38 of the entry's 36 mm²) beside a cut beyond the needle's end: the default refuses it and
+    the tracker finds the needle; at the old 0.3 it is taken, and the axis is 3° off."""
+    trk, world, acqs = _speck_beside_the_first_tip_cut(radius_mm=2.8)
+    entry_obs = trk._cross["entry"]
+    assert entry_obs.area_mm2 == pytest.approx(36.0)
+    assert isinstance(acqs[1][1], MissEvent) and "13.5 mm² is 38%" in acqs[1][1].reason
+    assert trk.tip_sections_refused_total == 1 and trk.tip_retreats_total == 1
+    est = _track_to_estimate(trk, world)
+    assert not est.interim and _tip_error(est, world) < 1.0 and _axis_off_deg(trk, world) < 1.0
+
+    trk, world, acqs = _speck_beside_the_first_tip_cut(0.3, radius_mm=2.8)
+    assert isinstance(acqs[1][1], AxisEvent) and trk.tip_sections_refused_total == 0
+    assert _axis_off_deg(trk, world) > 2.5
+
+
 def test_the_tip_sections_area_check_needs_a_recent_entry_and_a_valid_fraction() -> None:
     """With the entry cross-section older than ``max_pair_age_s`` there is nothing to compare with: the speck is
     taken (the pair is then too old for an axis, so nothing follows from it). Fractions outside [0, 1) are refused."""
     trk, _, _ = _speck_beside_the_first_tip_cut()
     assert trk._small_tip_section(9.0, trk._cross["entry"].acquired_at + trk.config.max_pair_age_s + 0.1) == ""
     assert trk._small_tip_section(9.0, trk._cross["entry"].acquired_at + 1.0) != ""
-    assert trk._small_tip_section(15.0, trk._cross["entry"].acquired_at + 1.0) == ""  # 42 % of 36 mm²
+    assert trk._small_tip_section(15.0, trk._cross["entry"].acquired_at + 1.0) != ""  # 42 % of 36 mm²
+    assert trk._small_tip_section(18.0, trk._cross["entry"].acquired_at + 1.0) == ""  # 50 %
     for bad in (1.0, -0.1, float("nan")):
         with pytest.raises(TrackerError, match="tip_section_min_area_fraction"):
             TrackerConfig(tip_section_min_area_fraction=bad)

@@ -263,18 +263,23 @@ class TrackerConfig:
     (a reset from the prior); 0 switches it off."""
     max_entry_advances: int = 3
     """At most this many advances of the entry cut since the guide last moved."""
-    tip_section_min_area_fraction: float = 0.3
+    tip_section_min_area_fraction: float = 0.5
     """A full update's tip cross-section detection whose area is less than this fraction of the entry cross-section's,
     seen within ``max_pair_age_s``, is not taken as the needle: the frame counts as a miss, and the tip cut retreats as
     after one that saw nothing (``tip_retreat_step_mm``). Both cuts are normal to the same predicted needle, so its
-    shaft gives them about the same artifact; a much smaller one is a dark speck beside the needle, or the needle's very
-    end at the slab's edge, whose centre a retreat replaces with one on the shaft either way. Measured in the thirtieth
-    session (docs/benchmarks.md, "Tip cross-section area"): of the tip cross-sections with an entry to compare, 446 in
-    25 + 25 hit-rate biopsies (box, sphere) and 50 in 44 tip-accuracy trials with the five-level segmenter then shipped,
-    and 55 in the same trials with a six-level one (the twenty-ninth session's candidate), all but two had at least 0.42
-    of the entry's area (0.59 in the tip-accuracy trials); the two were 4–6 px detections scored 0.65–0.67 at 0.19–0.20
-    of it, one of them 2.7 mm beside a needle the network could not see there, which turned the axis 4.1° and left the
-    tip 4.3 mm off. 0 switches the check off."""
+    shaft gives them about the same artifact; a much smaller one is a dark speck beside the needle, the needle's very
+    end at the slab's edge, or the tip's bloom seen beyond the end, whose centre a retreat replaces with one on the
+    shaft in every case. Measured in the thirtieth session (docs/benchmarks.md, "Tip cross-section area"): of the tip
+    cross-sections with an entry to compare, 446 in 25 + 25 hit-rate biopsies (box, sphere) and 50 in 44 tip-accuracy
+    trials with the five-level segmenter then shipped, and 55 in the same trials with a six-level one (the twenty-ninth
+    session's candidate), all but two had at least 0.42 of the entry's area (0.59 in the tip-accuracy trials); the two
+    were 4–6 px detections scored 0.65–0.67 at 0.19–0.20 of it, one of them 2.7 mm beside a needle the network could
+    not see there, which turned the axis 4.1° and left the tip 4.3 mm off. 0.3 until the thirty-fourth session, which
+    logged each cut against the simulator's true needle (the shipped six-level segmenter, the same hit-rate seeds):
+    the 430 tip cross-sections cut on the shaft had at least 0.46 of the entry's area (the 0.46 at the needle's very
+    end, 0.04 mm from the tip; the next 0.67), the 5 detections of cuts 0.9–1.1 mm beyond the tip 0.35–0.42, their
+    centres 3.0–5.2 mm beside the needle (one of them taken, at 0.35, for an axis 7.3° off). 0 switches the check
+    off."""
     b0_patient: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
     def __post_init__(self) -> None:
